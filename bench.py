@@ -1,0 +1,162 @@
+"""Benchmarks: throughput figures and ratios against a baseline run in the same process.
+
+    python bench.py env     # env steps/s: this project's env vs stock highway-env + LidarObservation
+    python bench.py lidar   # one LiDAR pass: vectorised vs highway-env's LidarObservation, same state
+    python bench.py model   # IntNet forward+backward agent-steps/s on a 200-step rollout batch
+    python bench.py train   # training env steps/s (learning included) with 1 and 2 workers
+
+Machines are shared and noisy: each figure is the median of several repeats, and only ratios
+measured in one run should be compared. These are benchmarks, not tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+
+def _median_rate(fn, repeats: int) -> float:
+    """Median over `repeats` of fn() -> (count, seconds)."""
+    rates = []
+    for _ in range(repeats):
+        count, seconds = fn()
+        rates.append(count / seconds)
+    return statistics.median(rates)
+
+
+# ------------------------------------------------------------------------------------- env
+def _stock_env(scenario: str):
+    """Stock highway-env on the same configuration, with highway-env's LidarObservation.
+
+    highway and intersection: highway-env's own (multi-agent) env classes, configured like
+    Table IV. merge: stock MergeEnv creates a single controlled vehicle (it cannot host 3 CAVs),
+    so its figure is for 1 LiDAR observer and is marked as such.
+    """
+    from highway_env.envs.highway_env import HighwayEnv
+    from highway_env.envs.intersection_env import MultiAgentIntersectionEnv
+    from highway_env.envs.merge_env import MergeEnv
+
+    from env import LIDAR_RANGE, LIDAR_RAYS, SCENARIOS
+
+    table = SCENARIOS[scenario]
+    lidar = {"type": "LidarObservation", "cells": LIDAR_RAYS, "maximum_range": LIDAR_RANGE}
+    meta = {"type": "DiscreteMetaAction", "target_speeds": list(np.linspace(*table["speed_range"], 3))}
+    common = {
+        "simulation_frequency": table["simulation_frequency"],
+        "policy_frequency": 1,
+        "duration": table["max_steps"],
+    }
+    if scenario == "merge":
+        return MergeEnv(config={**common, "observation": lidar, "action": meta}), 1
+    multi = {
+        **common,
+        "controlled_vehicles": table["n_cavs"],
+        "observation": {"type": "MultiAgentObservation", "observation_config": lidar},
+        "action": {"type": "MultiAgentAction", "action_config": meta},
+    }
+    if scenario == "highway":
+        return HighwayEnv(config={**multi, "vehicles_count": table["n_hdvs"], "lanes_count": 4}), table["n_cavs"]
+    multi["action"]["action_config"]["lateral"] = True
+    return MultiAgentIntersectionEnv(
+        config={**multi, "initial_vehicle_count": table["n_hdvs"] + 1, "spawn_probability": 0.0}
+    ), table["n_cavs"]
+
+
+def _steps_per_second(step_fn, reset_fn, n_steps: int):
+    """Run n_steps random-action steps (resets included in the time); -> (steps, seconds)."""
+    rng = np.random.default_rng(0)
+    reset_fn(0)
+    start = time.perf_counter()
+    episodes = 1
+    for _ in range(n_steps):
+        if step_fn(rng):
+            reset_fn(episodes)
+            episodes += 1
+    return n_steps, time.perf_counter() - start
+
+
+def bench_env(n_steps: int, repeats: int) -> None:
+    from env import SCENARIOS, make_env
+
+    print(f"env steps/s, random actions, resets included; median of {repeats} x {n_steps} steps")
+    print(f"{'scenario':<14}{'this env':>10}{'stock':>10}{'ratio':>8}  stock configuration")
+    for scenario in SCENARIOS:
+        env = make_env(scenario)
+
+        def ours(rng, env=env):
+            env.step({a: int(rng.integers(5)) for a in env.agents})
+            return not env.agents
+
+        stock, n_observers = _stock_env(scenario)
+
+        def theirs(rng, stock=stock, n=n_observers):
+            action = tuple(int(a) for a in rng.integers(5, size=n)) if n > 1 or scenario != "merge" else int(rng.integers(5))
+            _, _, terminated, truncated, _ = stock.step(action)
+            return terminated or truncated
+
+        rate_ours = _median_rate(lambda: _steps_per_second(ours, lambda s: env.reset(seed=s), n_steps), repeats)
+        rate_stock = _median_rate(lambda: _steps_per_second(theirs, lambda s: stock.reset(seed=s), n_steps), repeats)
+        note = "stock MergeEnv: 1 controlled vehicle only" if scenario == "merge" else "same counts"
+        print(f"{scenario:<14}{rate_ours:>10.1f}{rate_stock:>10.1f}{rate_ours / rate_stock:>7.2f}x  {note}")
+
+
+def bench_lidar(n_states: int, repeats: int) -> None:
+    """LiDAR alone: vectorised (all agents at once) vs LidarObservation (one agent at a time)."""
+    from highway_env.envs.common.observation import LidarObservation
+
+    from env import LIDAR_RANGE, LIDAR_RAYS, SCENARIOS, make_env
+
+    print(f"LiDAR passes/s over all CAVs of a state (world frame); median of {repeats} x {n_states} states")
+    print(f"{'scenario':<14}{'vectorised':>12}{'stock':>10}{'ratio':>8}")
+    for scenario in SCENARIOS:
+        env = make_env(scenario, lidar_frame="world")
+        env.reset(seed=0)
+        for _ in range(2):  # a state with vehicles in motion
+            env.step({a: 1 for a in env.agents})
+            if not env.agents:
+                env.reset(seed=1)
+        core = env.core
+        active = np.flatnonzero(core.active)
+        stock = []
+        for i in active:
+            observation = LidarObservation(core, cells=LIDAR_RAYS, maximum_range=LIDAR_RANGE)
+            observation.observer_vehicle = core.controlled_vehicles[i]
+            stock.append(observation)
+
+        def vectorised():
+            start = time.perf_counter()
+            for _ in range(n_states):
+                core.observation_type.lidar(active)
+            return n_states, time.perf_counter() - start
+
+        def reference():
+            start = time.perf_counter()
+            for _ in range(n_states):
+                [o.observe() for o in stock]
+            return n_states, time.perf_counter() - start
+
+        ours, theirs = _median_rate(vectorised, repeats), _median_rate(reference, repeats)
+        print(f"{scenario:<14}{ours:>12.1f}{theirs:>10.1f}{ours / theirs:>7.2f}x")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("what", choices=["env", "lidar", "model", "train"], help="what to benchmark")
+    parser.add_argument("--repeats", type=int, default=5, help="repeats; the median is printed")
+    parser.add_argument("--steps", type=int, default=300, help="env steps (env) or states (lidar) per repeat")
+    args = parser.parse_args()
+    if args.repeats < 1 or args.steps < 1:
+        parser.error("--repeats and --steps must be positive integers")
+    if args.what == "env":
+        bench_env(args.steps, args.repeats)
+    elif args.what == "lidar":
+        bench_lidar(args.steps, args.repeats)
+    else:
+        raise SystemExit(f"bench.py {args.what}: not written yet")
+
+
+if __name__ == "__main__":
+    main()
