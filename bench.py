@@ -142,6 +142,61 @@ def bench_lidar(n_states: int, repeats: int) -> None:
         print(f"{scenario:<14}{ours:>12.1f}{theirs:>10.1f}{ours / theirs:>7.2f}x")
 
 
+# ----------------------------------------------------------------------------------- model
+def bench_model(repeats: int, episodes: int = 5, steps: int = 40, n_agents: int = 4, obs_dim: int = 133) -> None:
+    """Forward + backward of a 200-step rollout batch (5 episodes x 40 steps x 4 agents).
+
+    Table V sizes, one torch thread (as in the learner), random observations with all agents
+    active and in range (the densest graph); Eq. (7) + Eq. (6) losses as in train.py.
+    """
+    import torch
+
+    import baselines
+    import intnet
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    cfg = intnet.IntNetConfig()
+    methods = {"nocomm": baselines.NoComm, "commnet": baselines.CommNet, "ic3net": baselines.IC3Net,
+               "magic": baselines.MAGIC, "intnet": intnet.IntNet}
+    obs = torch.rand(steps + 1, episodes, n_agents, obs_dim)
+    comm = ~torch.eye(n_agents, dtype=torch.bool).expand(episodes, n_agents, n_agents)
+    active = torch.ones(episodes, n_agents, dtype=torch.bool)
+    rewards = torch.rand(episodes, steps, n_agents)
+    mask = torch.ones(episodes, steps, n_agents)
+    agent_steps = episodes * steps * n_agents
+    print(f"forward+backward over {episodes} episodes x {steps} steps x {n_agents} agents = "
+          f"{episodes * steps} env steps; median of {repeats}; 1 torch thread")
+    print(f"{'method':<10}{'agent-steps/s':>15}{'ms/update':>11}{'vs nocomm':>11}")
+    rates = {}
+    for name, cls in methods.items():
+        model = cls(obs_dim, 5, cfg)
+
+        def update(model=model):
+            start = time.perf_counter()
+            state = model.initial_state(episodes, n_agents)
+            log_prob, value, obs_loss = [], [], []
+            for t in range(steps):
+                out, state = model(obs[t], state, comm, active)
+                log_prob.append(out.log_prob)
+                value.append(out.value)
+                if out.predicted_next_obs is not None:
+                    obs_loss.append(intnet.obs_prediction_loss(out.predicted_next_obs, obs[t + 1], active))
+            log_prob, value = torch.stack(log_prob, 1), torch.stack(value, 1)
+            returns = intnet.discounted_returns(rewards, mask, cfg.gamma)
+            loss = intnet.actor_critic_loss(log_prob, value, returns, mask, cfg.value_coeff)
+            if obs_loss:
+                loss = loss + torch.stack(obs_loss).mean()
+            model.zero_grad()
+            loss.backward()
+            return agent_steps, time.perf_counter() - start
+
+        update()  # warm-up
+        rates[name] = _median_rate(update, repeats)
+        print(f"{name:<10}{rates[name]:>15.0f}{1000 * agent_steps / rates[name]:>11.0f}"
+              f"{rates[name] / rates['nocomm']:>10.2f}x")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("what", choices=["env", "lidar", "model", "train"], help="what to benchmark")
@@ -154,6 +209,8 @@ def main() -> None:
         bench_env(args.steps, args.repeats)
     elif args.what == "lidar":
         bench_lidar(args.steps, args.repeats)
+    elif args.what == "model":
+        bench_model(args.repeats)
     else:
         raise SystemExit(f"bench.py {args.what}: not written yet")
 
