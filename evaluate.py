@@ -1,0 +1,586 @@
+"""Evaluation of trained runs and the paper's tables and figures (Tables I-III, Figs. 4-8).
+
+    python evaluate.py                      # every run under runs/ -> results/
+    python evaluate.py --runs runs/intersection__intnet__0 --render
+    python evaluate.py --greedy             # argmax actions and gates instead of sampling
+
+What it does, top to bottom:
+  1. finds every run folder (config.json + checkpoint.pt) under --runs;
+  2. evaluates each checkpoint on --episodes (100) test episodes whose env seeds are
+     10**9 + i, i = 0..99: disjoint from every training seed (< 10**9) and the same for every
+     run, so methods are compared on the same traffic. Results are cached in the run folder;
+  3. writes under --results the paper's tables as Markdown and CSV, mean +/- std over seeds,
+     each built from whatever runs exist and listing the cells that have none:
+       table1_arrival.{md,csv}    Table I: arrival % per method and scenario
+       table2_scalability.{md,csv} Table II: collision % of IntNet and IC3Net, 2..10 CAVs
+       table3_scheduler.{md,csv}  Table III: graph density and success, with/without scheduler
+       fig8_horizon.{md,csv}      Fig. 8: success vs prediction horizon H (lane merging)
+       runs.csv                   every evaluated run with its metrics and training budget
+  4. plots (PNG): fig4_team_reward, fig5_success (learning curves, mean +/- std over seeds),
+     fig6b_collision_vs_cavs, fig7_comm_heatmaps, fig8_horizon;
+  5. --render: a GIF of one evaluation episode per selected run, communication links drawn.
+
+Metrics (per test episode, from env.episode_metrics):
+  arrival (success) rate  % of episodes in which every CAV reached its destination;
+  collision rate          % of episodes in which at least one CAV crashed;
+  team return             sum over steps of the team reward (mean over CAVs of their rewards);
+  graph density           links received / possible directed links, pooled over the episode's
+                          steps and communication rounds; a possible link is an ordered pair
+                          (i, j), i != j, of active CAVs within the 60 m comm range. 1.0 = every
+                          agent hears every in-range agent; undefined (-) for No-Comm.
+The std is the sample std (ddof=1) over seeds; a single seed shows no std.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import fnmatch
+import json
+import math
+import multiprocessing
+import os
+import sys
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+
+import train
+
+METHOD_ORDER = ["nocomm", "ic3net", "commnet", "magic", "intnet"]  # Table I's row order
+METHOD_LABEL = {"nocomm": "No Comm", "ic3net": "IC3Net", "commnet": "CommNet", "magic": "MAGIC", "intnet": "IntNet (Ours)"}
+SCENARIO_LABEL = {"highway": "Highway", "intersection": "Intersection", "merge": "Lane Merging"}
+TABLE2_CAVS = [2, 4, 6, 8, 10]
+FIG8_HORIZONS = [1, 2, 3, 4, 5, 6]
+
+
+@dataclass
+class Args:
+    runs: str = "runs"
+    """folder holding run folders (or one run folder); comma-separate several"""
+    results: str = "results"
+    """output folder of the tables, plots and GIFs"""
+    episodes: int = 100
+    """test episodes per run (the paper: 100)"""
+    greedy: bool = False
+    """argmax actions/gates and no Gumbel noise (default: actions sampled from the policy, as in training)"""
+    workers: int = 0
+    """evaluation worker processes (0 = one per CPU core; 1 = in this process)"""
+    only: Optional[str] = None
+    """evaluate only runs whose folder name matches this glob (e.g. 'intersection__*')"""
+    force: bool = False
+    """re-evaluate even when a cached evaluation of the same checkpoint exists"""
+    plots_only: bool = False
+    """skip evaluation: only the learning curves (Figs. 4-5) from progress.csv"""
+    render: bool = False
+    """also save a GIF of one evaluation episode (links drawn) for each selected run"""
+    render_episode: int = 0
+    """which evaluation episode (index i, env seed 10**9 + i) to render / use for Fig. 7"""
+    curve_window: int = 200
+    """learning curves: moving average over this many training episodes"""
+
+
+def parse_args(argv=None) -> Args:
+    parser = train.OneLineErrorParser(description=__doc__.split("\n")[0],
+                                      epilog=f"Evaluation episode i uses env seed {train.EVAL_SEED_OFFSET} + i; "
+                                             "training env seeds are below 10**9.")
+    docs = train._field_docs(Args)
+    for f in dataclasses.fields(Args):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in (bool, "bool"):
+            parser.add_argument(flag, action="store_true", help=docs[f.name])
+            continue
+        kind = {"int": int, "str": str}[str(f.type).replace("Optional[", "").rstrip("]")]
+        shown = "" if f.default is None else f" (default: {f.default})"
+        parser.add_argument(flag, type=kind, default=f.default, help=docs[f.name] + shown)
+    args = Args(**vars(parser.parse_args(argv)))
+    if args.episodes <= 0:
+        parser.error(f"--episodes must be a positive integer, got {args.episodes}")
+    if args.workers < 0 or args.render_episode < 0 or args.curve_window <= 0:
+        parser.error("--workers and --render-episode must be >= 0 and --curve-window positive")
+    for path in args.runs.split(","):
+        if not os.path.isdir(path):
+            parser.error(f"--runs {path}: no such folder")
+    return args
+
+
+# ----------------------------------------------------------------------------------------------
+# 1. Runs
+# ----------------------------------------------------------------------------------------------
+def find_runs(roots: str, only: Optional[str] = None) -> list[dict]:
+    """Every run folder (holding config.json) under the comma-separated roots."""
+    runs = []
+    for root in roots.split(","):
+        candidates = [root] if os.path.exists(os.path.join(root, "config.json")) else [
+            os.path.join(root, d) for d in sorted(os.listdir(root))]
+        for path in candidates:
+            cfg_path = os.path.join(path, "config.json")
+            if not os.path.isfile(cfg_path) or (only and not fnmatch.fnmatch(os.path.basename(path), only)):
+                continue
+            with open(cfg_path) as fh:
+                config = json.load(fh)
+            runs.append({"dir": path, "name": os.path.basename(os.path.normpath(path)), "config": config,
+                         "checkpoint": os.path.join(path, "checkpoint.pt")})
+    return runs
+
+
+def run_key(run: dict) -> dict:
+    """The settings that place a run in a table cell."""
+    a, n = run["config"]["args"], run["config"]["n_agents"]
+    return {"scenario": a["scenario"], "method": a["method"], "seed": a["seed"], "n_agents": n,
+            "horizon": a["horizon"], "scheduler": not a["no_scheduler"]}
+
+
+def default_n(scenario: str) -> int:
+    import env
+
+    return env.SCENARIOS[scenario]["n_cavs"]
+
+
+# ----------------------------------------------------------------------------------------------
+# 2. Evaluation of one checkpoint
+# ----------------------------------------------------------------------------------------------
+def load_run(run: dict):
+    """(method, env spec, model config dict, numpy state dict, trained episodes) of a checkpoint."""
+    ckpt = train.load_checkpoint(run["checkpoint"])
+    state = {k: v.numpy() for k, v in ckpt["model"].items()}
+    spec = train.env_kwargs(train.Args(**ckpt["config"]))
+    return ckpt["method"], spec, ckpt["model_config"], state, ckpt["episodes"]
+
+
+def evaluate_run(run: dict, args: Args) -> dict:
+    """Play args.episodes test episodes (seeds 10**9 + i) with the run's checkpoint; cached."""
+    mode = "greedy" if args.greedy else "sampled"
+    cache = os.path.join(run["dir"], f"eval_{mode}_{args.episodes}.json")
+    mtime = os.path.getmtime(run["checkpoint"])
+    if not args.force and os.path.exists(cache):
+        with open(cache) as fh:
+            cached = json.load(fh)
+        if cached.get("checkpoint_mtime") == mtime:
+            return cached
+    method, spec, cfg, state, trained = load_run(run)
+    tasks = [(i, args.greedy) for i in range(args.episodes)]
+    if args.workers == 1:
+        env, model = train.build_env_and_model(method, spec, cfg, state)
+        episodes = [train.run_episode(env, model, *train.eval_seeds(i), greedy=args.greedy) for i, _ in tasks]
+        env.close()
+    else:
+        workers = min(args.workers or train.available_cores(), args.episodes)
+        with multiprocessing.get_context("spawn").Pool(workers, initializer=train.init_worker,
+                                                       initargs=(method, spec, cfg, state)) as pool:
+            episodes = pool.map(train.eval_episode, tasks, chunksize=1)
+    per_episode = []
+    for e in episodes:
+        m = e["metrics"]
+        density = m["links_used"] / m["links_possible"] if m["links_possible"] and m["comm_rounds"] else None
+        per_episode.append({"arrived_all": m["arrived_all"], "collided": m["collided"], "team_return": m["team_return"],
+                            "steps": m["steps"], "graph_density": density, "links_outside_range": m["links_outside_range"]})
+    densities = [p["graph_density"] for p in per_episode if p["graph_density"] is not None]
+    result = {
+        "run": run["name"], **run_key(run), "trained_episodes": trained, "mode": mode, "episodes": args.episodes,
+        "eval_seeds": f"{train.EVAL_SEED_OFFSET}..{train.EVAL_SEED_OFFSET + args.episodes - 1}",
+        "arrival_rate": 100.0 * np.mean([p["arrived_all"] for p in per_episode]),
+        "collision_rate": 100.0 * np.mean([p["collided"] for p in per_episode]),
+        "team_return": float(np.mean([p["team_return"] for p in per_episode])),
+        "graph_density": float(np.mean(densities)) if densities else None,
+        "links_outside_range": int(sum(p["links_outside_range"] for p in per_episode)),
+        "checkpoint_mtime": mtime, "per_episode": per_episode,
+    }
+    with open(cache + ".tmp", "w") as fh:
+        json.dump(result, fh)
+    os.replace(cache + ".tmp", cache)
+    return result
+
+
+# ----------------------------------------------------------------------------------------------
+# 3. Tables: mean +/- std over seeds of whatever runs exist
+# ----------------------------------------------------------------------------------------------
+def aggregate(values: list[float]) -> tuple[float, float, int]:
+    values = [v for v in values if v is not None and not math.isnan(v)]
+    if not values:
+        return float("nan"), float("nan"), 0
+    return float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else float("nan"), len(values)
+
+
+def cell(values: list[float], digits: int = 1) -> str:
+    mean, std, n = aggregate(values)
+    if n == 0:
+        return "-"
+    text = f"{mean:.{digits}f}" + (f" ± {std:.{digits}f}" if n > 1 else "")
+    return f"{text} (n={n})"
+
+
+def select(results: list[dict], **want) -> list[dict]:
+    return [r for r in results if all(r[k] == v for k, v in want.items())]
+
+
+def main_config(results: list[dict], scenario: str) -> list[dict]:
+    """Runs with the paper's main settings: default CAV count, H = 2, scheduler on."""
+    return select(results, scenario=scenario, n_agents=default_n(scenario), horizon=2, scheduler=True)
+
+
+def write_table(path_stem: str, title: str, header: list[str], rows: list[list[str]], csv_rows: list[dict],
+                notes: list[str]) -> str:
+    md = [f"## {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    md += ["| " + " | ".join(r) + " |" for r in rows]
+    md += [""] + [f"- {n}" for n in notes] + [""]
+    with open(path_stem + ".md", "w") as fh:
+        fh.write("\n".join(md))
+    with open(path_stem + ".csv", "w", newline="") as fh:
+        if csv_rows:
+            writer = csv.DictWriter(fh, list(csv_rows[0]))
+            writer.writeheader()
+            writer.writerows(csv_rows)
+    return "\n".join(md)
+
+
+def stat_row(label: dict, runs: list[dict], metric: str) -> dict:
+    mean, std, n = aggregate([r[metric] for r in runs])
+    return {**label, "metric": metric, "mean": mean, "std": std, "n_seeds": n,
+            "seeds": " ".join(str(r["seed"]) for r in runs),
+            "trained_episodes": " ".join(str(r["trained_episodes"]) for r in runs)}
+
+
+def budget_note(runs: list[dict]) -> str:
+    budgets = sorted({r["trained_episodes"] for r in runs})
+    return "training budgets (episodes) of the runs used: " + (", ".join(map(str, budgets)) if budgets else "none")
+
+
+def make_tables(results: list[dict], args: Args) -> str:
+    mode = "greedy (argmax)" if args.greedy else "sampled from the policy"
+    common = f"{args.episodes} test episodes per run, env seeds {train.EVAL_SEED_OFFSET}+i; actions {mode}; mean ± std (sample std) over seeds, n = seeds"
+    out = []
+
+    # Table I: arrival % per method and scenario (main settings).
+    rows, csv_rows, missing, used = [], [], [], []
+    for method in METHOD_ORDER:
+        row = [METHOD_LABEL[method]]
+        for sc in SCENARIO_LABEL:
+            runs = select(main_config(results, sc), method=method)
+            used += runs
+            row.append(cell([r["arrival_rate"] for r in runs]))
+            csv_rows.append(stat_row({"method": method, "scenario": sc}, runs, "arrival_rate"))
+            if not runs:
+                missing.append(f"{method}/{sc}")
+        rows.append(row)
+    out.append(write_table(os.path.join(args.results, "table1_arrival"), "Table I: test arrival rate (%)",
+                           ["Method"] + list(SCENARIO_LABEL.values()), rows, csv_rows,
+                           [common, budget_note(used), "missing runs: " + (", ".join(missing) or "none")]))
+
+    # Table II: collision % of IntNet and IC3Net vs CAV count (intersection, H = 2, scheduler on).
+    rows, csv_rows, missing, used = [], [], [], []
+    for n in TABLE2_CAVS:
+        row = [str(n)]
+        for method in ("intnet", "ic3net"):
+            runs = select(results, scenario="intersection", method=method, n_agents=n, horizon=2, scheduler=True)
+            used += runs
+            row.append(cell([r["collision_rate"] for r in runs]))
+            csv_rows.append(stat_row({"n_cavs": n, "method": method}, runs, "collision_rate"))
+            if not runs:
+                missing.append(f"{method}/n={n}")
+        rows.append(row)
+    out.append(write_table(os.path.join(args.results, "table2_scalability"),
+                           "Table II: test collision rate (%) vs agent count (intersection)",
+                           ["Agent Count", "IntNet", "IC3Net"], rows, csv_rows,
+                           [common, budget_note(used), "missing runs: " + (", ".join(missing) or "none")]))
+
+    # Table III: IntNet in the intersection with and without the scheduler.
+    rows, csv_rows, missing, used = [], [], [], []
+    for label, sched in (("No Scheduler", False), ("Scheduler", True)):
+        runs = select(results, scenario="intersection", method="intnet", n_agents=default_n("intersection"),
+                      horizon=2, scheduler=sched)
+        used += runs
+        rows.append([label, cell([r["graph_density"] for r in runs], 2), cell([r["arrival_rate"] for r in runs])])
+        csv_rows.append(stat_row({"setting": label}, runs, "graph_density"))
+        csv_rows.append(stat_row({"setting": label}, runs, "arrival_rate"))
+        if not runs:
+            missing.append(label)
+    out.append(write_table(os.path.join(args.results, "table3_scheduler"),
+                           "Table III: effect of the communication scheduler (IntNet, intersection)",
+                           ["", "Graph Density", "Success rate (%)"], rows, csv_rows,
+                           [common, "graph density: links received / possible directed links between active "
+                            "CAVs within 60 m, pooled over an episode's steps and both rounds, averaged over episodes",
+                            budget_note(used), "missing runs: " + (", ".join(missing) or "none")]))
+
+    # Fig. 8: success vs horizon H (IntNet, lane merging).
+    rows, csv_rows, missing, used = [], [], [], []
+    for h in FIG8_HORIZONS:
+        runs = select(results, scenario="merge", method="intnet", n_agents=default_n("merge"), horizon=h, scheduler=True)
+        used += runs
+        rows.append([str(h), cell([r["arrival_rate"] for r in runs])])
+        csv_rows.append(stat_row({"horizon": h}, runs, "arrival_rate"))
+        if not runs:
+            missing.append(f"H={h}")
+    out.append(write_table(os.path.join(args.results, "fig8_horizon"), "Fig. 8: test success rate (%) vs horizon H (lane merging)",
+                           ["H", "Success rate (%)"], rows, csv_rows,
+                           [common, budget_note(used), "missing runs: " + (", ".join(missing) or "none")]))
+
+    # Every run, for reference.
+    with open(os.path.join(args.results, "runs.csv"), "w", newline="") as fh:
+        fields = ["run", "scenario", "method", "seed", "n_agents", "horizon", "scheduler", "trained_episodes", "mode",
+                  "episodes", "eval_seeds", "arrival_rate", "collision_rate", "team_return", "graph_density", "links_outside_range"]
+        writer = csv.DictWriter(fh, fields)
+        writer.writeheader()
+        writer.writerows({k: r[k] for k in fields} for r in results)
+    return "\n".join(out)
+
+
+# ----------------------------------------------------------------------------------------------
+# 4. Plots
+# ----------------------------------------------------------------------------------------------
+def read_progress(run: dict) -> Optional[dict]:
+    path = os.path.join(run["dir"], "progress.csv")
+    if not os.path.exists(path):
+        return None
+    with open(path) as fh:
+        rows = list(csv.DictReader(fh))
+    if not rows:
+        return None
+    return {k: np.array([float(r[k]) for r in rows]) for k in ("episodes", "team_return", "arrival_rate", "collision_rate")}
+
+
+def smoothed_curve(progress: dict, metric: str, window: int, grid: np.ndarray) -> np.ndarray:
+    """Moving average of a per-update metric over ~`window` episodes, sampled on `grid` episodes."""
+    episodes = progress["episodes"]
+    per_update = np.diff(np.concatenate([[0.0], episodes]))  # episodes in each update
+    weighted = np.cumsum(progress[metric] * per_update)
+    count = np.cumsum(per_update)
+    lo = np.searchsorted(count, count - window, side="left")  # first update inside the window
+    total = weighted - np.where(lo > 0, weighted[np.maximum(lo - 1, 0)], 0.0)
+    n = count - np.where(lo > 0, count[np.maximum(lo - 1, 0)], 0.0)
+    return np.interp(grid, episodes, total / n)
+
+
+def plot_learning_curves(runs: list[dict], args: Args) -> list[str]:
+    """Figs. 4-5: team reward and success rate during training, mean +/- std across seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    for metric, fig_name, ylabel in (("team_return", "fig4_team_reward", "team reward (episode return)"),
+                                     ("arrival_rate", "fig5_success", "success (arrival) rate (%)")):
+        fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+        for ax, sc in zip(axes, SCENARIO_LABEL):
+            for method in METHOD_ORDER:
+                group = [r for r in runs if run_key(r)["scenario"] == sc and run_key(r)["method"] == method
+                         and run_key(r)["n_agents"] == default_n(sc) and run_key(r)["horizon"] == 2 and run_key(r)["scheduler"]]
+                curves = [p for p in (read_progress(r) for r in group) if p is not None]
+                if not curves:
+                    continue
+                end = min(p["episodes"][-1] for p in curves)
+                grid = np.linspace(min(p["episodes"][0] for p in curves), end, 200)
+                ys = np.stack([smoothed_curve(p, metric, args.curve_window, grid) for p in curves])
+                mean, std = ys.mean(0), (ys.std(0, ddof=1) if len(ys) > 1 else np.zeros_like(grid))
+                ax.plot(grid, mean, label=f"{METHOD_LABEL[method]} (n={len(ys)})")
+                ax.fill_between(grid, mean - std, mean + std, alpha=0.25)
+            ax.set_title(SCENARIO_LABEL[sc])
+            ax.set_xlabel("training episodes")
+            ax.set_ylabel(ylabel)
+            ax.grid(alpha=0.3)
+            if ax.lines:
+                ax.legend(fontsize=8)
+            else:
+                ax.text(0.5, 0.5, "no runs", ha="center", va="center", transform=ax.transAxes)
+        fig.suptitle(f"{ylabel} during training (moving average over {args.curve_window} episodes; band = ±1 std over seeds)")
+        fig.tight_layout()
+        path = os.path.join(args.results, fig_name + ".png")
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def plot_bars(results: list[dict], args: Args) -> list[str]:
+    """Fig. 6b (collision vs CAV count) and Fig. 8 (success vs H) from the evaluated runs."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    fig, ax = plt.subplots(figsize=(5, 4))
+    for method in ("intnet", "ic3net"):
+        stats = [aggregate([r["collision_rate"] for r in select(results, scenario="intersection", method=method,
+                                                                 n_agents=n, horizon=2, scheduler=True)]) for n in TABLE2_CAVS]
+        xs = [n for n, s in zip(TABLE2_CAVS, stats) if s[2]]
+        if xs:
+            mean = np.array([s[0] for s in stats if s[2]])
+            std = np.nan_to_num(np.array([s[1] for s in stats if s[2]]))
+            ax.errorbar(xs, mean, yerr=std, marker="o", capsize=3, label=METHOD_LABEL[method])
+    ax.set_xlabel("number of CAVs")
+    ax.set_ylabel("test collision rate (%)")
+    ax.set_title("Fig. 6b: collision rate vs agent count (intersection)")
+    ax.grid(alpha=0.3)
+    if ax.lines:
+        ax.legend()
+    fig.tight_layout()
+    written.append(os.path.join(args.results, "fig6b_collision_vs_cavs.png"))
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(5, 4))
+    stats = [aggregate([r["arrival_rate"] for r in select(results, scenario="merge", method="intnet",
+                                                           n_agents=default_n("merge"), horizon=h, scheduler=True)])
+             for h in FIG8_HORIZONS]
+    xs = [h for h, s in zip(FIG8_HORIZONS, stats) if s[2]]
+    if xs:
+        ax.errorbar(xs, [s[0] for s in stats if s[2]], yerr=np.nan_to_num([s[1] for s in stats if s[2]]),
+                    marker="o", capsize=3)
+    ax.set_xlabel("prediction horizon H")
+    ax.set_ylabel("test success rate (%)")
+    ax.set_title("Fig. 8: success vs horizon (lane merging)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    written.append(os.path.join(args.results, "fig8_horizon.png"))
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+    return written
+
+
+def communication_moments(episode: dict) -> tuple[int, int]:
+    """Fig. 7's two moments: entering = earliest step with the most possible links (all CAVs
+    close, approaching the intersection); leaving = last step with any possible link (most CAVs
+    have exited; the links left are between CAVs still inside)."""
+    _, possible, _ = train.link_counts(episode["adjacency"], episode["comm_mask"])
+    entering = int(np.argmax(possible))
+    leaving = int(np.nonzero(possible)[0][-1]) if possible.any() else len(possible) - 1
+    return entering, leaving
+
+
+def plot_comm_heatmaps(run: dict, args: Args) -> Optional[str]:
+    """Fig. 7: communication graphs (who receives from whom) at two moments of one test episode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    method, spec, cfg, state, _ = load_run(run)
+    env, model = train.build_env_and_model(method, spec, cfg, state)
+    episode = train.run_episode(env, model, *train.eval_seeds(args.render_episode), greedy=args.greedy)
+    env.close()
+    rounds = episode["adjacency"].shape[1]
+    if rounds == 0:
+        return None
+    moments = dict(zip(("entering", "leaving"), communication_moments(episode)))
+    fig, axes = plt.subplots(rounds, 2, figsize=(8, 3.8 * rounds), squeeze=False)
+    n = episode["comm_mask"].shape[-1]
+    used_or_not = matplotlib.colors.ListedColormap(["#3b4cc0", "#f6d55c"])  # 0 = not used, 1 = used
+    for col, (name, t) in enumerate(moments.items()):
+        possible = episode["comm_mask"][t]
+        for r in range(rounds):
+            ax = axes[r, col]
+            ax.set_facecolor("lightgrey")  # masked cells: link impossible (self, out of range, inactive)
+            ax.imshow(np.ma.masked_where(~possible, episode["adjacency"][t, r].astype(float)), cmap=used_or_not,
+                      vmin=0, vmax=1)
+            for i in range(n):
+                for j in range(n):
+                    ax.text(j, i, str(int(episode["adjacency"][t, r, i, j])) if possible[i, j] else "-",
+                            ha="center", va="center", fontsize=9)
+            ax.set_xticks(range(n))
+            ax.set_yticks(range(n))
+            ax.set_xlabel("sender j (vehicle id)")
+            ax.set_ylabel("receiver i (vehicle id)")
+            ax.set_title(f"{name} (step {t}), round {r + 1}", fontsize=10)
+    fig.suptitle(f"Fig. 7: communication graphs, {run['name']}, test episode {args.render_episode}\n"
+                 "1 = i received from j, 0 = possible link not used, grey '-' = impossible (self, >60 m, inactive)",
+                 fontsize=10)
+    fig.tight_layout()
+    path = os.path.join(args.results, "fig7_comm_heatmaps.png")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+# ----------------------------------------------------------------------------------------------
+# 5. GIF with communication links
+# ----------------------------------------------------------------------------------------------
+def render_gif(run: dict, args: Args) -> str:
+    """Save one evaluation episode as a GIF: each frame is the state the agents acted on, with
+    every link used that step drawn from sender to receiver (round 1 blue, round 2 orange)."""
+    from PIL import Image, ImageDraw
+
+    method, spec, cfg, state, _ = load_run(run)
+    env, model = train.build_env_and_model(method, {**spec, "render_mode": "rgb_array"}, cfg, state)
+    frames = []
+    colours = [(30, 110, 255), (255, 140, 0), (200, 0, 200)]
+
+    scale = 2  # highway-env's frames are small (600 x 150 on the highway): draw on a 2x enlargement
+
+    def enlarged(frame):
+        image = Image.fromarray(frame)
+        return image.resize((image.width * scale, image.height * scale), Image.NEAREST)
+
+    def draw(env, t, out, comm, active):
+        image = enlarged(env.render())
+        pixels = env.pixel_positions() * scale
+        canvas = ImageDraw.Draw(image)
+        for r, adjacency in enumerate(out.adjacency):
+            receivers, senders = np.nonzero(adjacency[0].numpy() > 0.5)
+            for i, j in zip(receivers, senders):
+                if i == j:
+                    continue
+                shift = 3 * r  # rounds side by side
+                (x0, y0), (x1, y1) = pixels[j] + shift, pixels[i] + shift
+                canvas.line([(x0, y0), (x1, y1)], fill=colours[r % 3], width=2)
+                canvas.ellipse([x1 - 3, y1 - 3, x1 + 3, y1 + 3], fill=colours[r % 3])  # dot at the receiver
+        for i, (x, y) in enumerate(pixels):
+            if active[i]:
+                canvas.text((x + 6, y - 12), str(i), fill=(0, 0, 0))
+        canvas.text((5, 5), f"{run['name']}  step {t}", fill=(0, 0, 0))
+        frames.append(image)
+
+    episode = train.run_episode(env, model, *train.eval_seeds(args.render_episode), greedy=args.greedy, on_step=draw)
+    final = enlarged(env.render())
+    m = episode["metrics"]
+    ImageDraw.Draw(final).text((5, 5), f"end: arrived_all={m['arrived_all']} collided={m['collided']}", fill=(0, 0, 0))
+    frames.append(final)
+    env.close()
+    path = os.path.join(args.results, f"{run['name']}_episode{args.render_episode}.gif")
+    frames[0].save(path, save_all=True, append_images=frames[1:], duration=400, loop=0)
+    return path
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    torch.set_num_threads(1)  # B = 1 rollouts: extra threads only add overhead
+    os.makedirs(args.results, exist_ok=True)
+    runs = find_runs(args.runs, args.only)
+    if not runs:
+        print(f"evaluate.py: no run folders (config.json) under {args.runs}", file=sys.stderr)
+    written = plot_learning_curves(runs, args)
+    if not args.plots_only:
+        results = []
+        for run in runs:
+            if not os.path.exists(run["checkpoint"]):
+                print(f"skipping {run['name']}: no checkpoint.pt yet", file=sys.stderr)
+                continue
+            result = evaluate_run(run, args)
+            results.append(result)
+            density = "-" if result["graph_density"] is None else f"{result['graph_density']:.2f}"
+            print(f"{run['name']}: arrival {result['arrival_rate']:.1f}%  collision {result['collision_rate']:.1f}%  "
+                  f"team return {result['team_return']:.2f}  density {density}  "
+                  f"({result['episodes']} episodes, {result['mode']}, trained {result['trained_episodes']} episodes)")
+        print(make_tables(results, args))
+        written += plot_bars(results, args)
+        fig7_runs = [r for r in runs if os.path.exists(r["checkpoint"]) and run_key(r)["scenario"] == "intersection"
+                     and run_key(r)["method"] == "intnet" and run_key(r)["n_agents"] == default_n("intersection")]
+        fig7_runs.sort(key=lambda r: (not run_key(r)["scheduler"], run_key(r)["horizon"] != 2, run_key(r)["seed"]))
+        if fig7_runs:
+            path = plot_comm_heatmaps(fig7_runs[0], args)
+            written += [path] if path else []
+        else:
+            print("Fig. 7: no IntNet intersection run with a checkpoint; heatmaps not drawn", file=sys.stderr)
+        if args.render:
+            for run in runs:
+                if os.path.exists(run["checkpoint"]):
+                    written.append(render_gif(run, args))
+    print("wrote:", *written, sep="\n  ")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,164 @@
+"""evaluate.py: the real script on checkpoints that train.py wrote, and the definitions behind the tables."""
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import evaluate  # noqa: E402
+import train  # noqa: E402
+
+TINY = ["--scenario", "intersection", "--batch-size", "20", "--episodes", "3", "--no-tensorboard"]
+
+
+def run_script(script, *flags, timeout=300):
+    return subprocess.run([sys.executable, script, *flags], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def runs_dir(tmp_path_factory):
+    """Two tiny training runs (IntNet with 2 workers, IC3Net with 1) written by train.py."""
+    out = tmp_path_factory.mktemp("runs")
+    for method, workers in (("intnet", "2"), ("ic3net", "1")):
+        result = run_script("train.py", *TINY, "--method", method, "--workers", workers, "--out", str(out))
+        assert result.returncode == 0, result.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def evaluated(runs_dir, tmp_path_factory):
+    results = tmp_path_factory.mktemp("results")
+    result = run_script("evaluate.py", "--runs", str(runs_dir), "--results", str(results), "--episodes", "3",
+                        "--workers", "2", "--render")
+    assert result.returncode == 0, result.stderr
+    return results, result.stdout
+
+
+def test_tables_and_figures_from_the_checkpoints(evaluated):
+    results, _ = evaluated
+    for name in ("table1_arrival", "table2_scalability", "table3_scheduler", "fig8_horizon"):
+        assert (results / f"{name}.md").exists() and (results / f"{name}.csv").exists()
+    for name in ("fig4_team_reward", "fig5_success", "fig6b_collision_vs_cavs", "fig7_comm_heatmaps", "fig8_horizon"):
+        assert (results / f"{name}.png").stat().st_size > 1000
+    table1 = (results / "table1_arrival.md").read_text()
+    intnet_row = next(line for line in table1.splitlines() if line.startswith("| IntNet"))
+    assert intnet_row.split("|")[3].strip().endswith("(n=1)")  # the intersection cell has one seed
+    assert "missing runs:" in table1 and "magic/intersection" in table1 and "intnet/highway" in table1
+    assert "actions sampled" in table1 and "env seeds 1000000000+i" in table1
+    table2 = (results / "table2_scalability.md").read_text()
+    row4 = next(line for line in table2.splitlines() if line.startswith("| 4 |"))
+    assert row4.count("(n=1)") == 2  # IntNet and IC3Net at the default 4 CAVs
+    assert "intnet/n=6" in table2  # listed as missing
+    with open(results / "runs.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert {r["method"] for r in rows} == {"intnet", "ic3net"}
+    assert all(r["eval_seeds"] == "1000000000..1000000002" and r["episodes"] == "3" for r in rows)
+    assert all(r["links_outside_range"] == "0" for r in rows)  # no message beyond 60 m in any test episode
+
+
+def test_render_gif_has_one_frame_per_step(evaluated):
+    from PIL import Image
+
+    results, _ = evaluated
+    gifs = sorted(results.glob("*.gif"))
+    assert [g.name for g in gifs] == ["intersection__ic3net__0_episode0.gif", "intersection__intnet__0_episode0.gif"]
+    with Image.open(gifs[1]) as gif:
+        assert 2 <= gif.n_frames <= 16  # at most 15 steps + the final frame
+        frame = np.asarray(gif.convert("RGB"))
+    assert frame.std() > 10  # a real rendered road, not a blank (black) frame
+
+
+def test_evaluation_is_cached_and_repeatable(runs_dir, evaluated, tmp_path):
+    results, _ = evaluated
+    cache = runs_dir / "intersection__intnet__0" / "eval_sampled_3.json"
+    first = json.loads(cache.read_text())
+    # --force re-plays the same seeded test episodes in one process: identical numbers
+    again = run_script("evaluate.py", "--runs", str(runs_dir / "intersection__intnet__0"), "--results", str(tmp_path),
+                       "--episodes", "3", "--workers", "1", "--force")
+    assert again.returncode == 0, again.stderr
+    second = json.loads(cache.read_text())
+    assert first["per_episode"] == second["per_episode"]
+
+
+def test_greedy_mode_is_stated(runs_dir, tmp_path):
+    result = run_script("evaluate.py", "--runs", str(runs_dir), "--only", "*ic3net*", "--results", str(tmp_path),
+                        "--episodes", "2", "--workers", "1", "--greedy")
+    assert result.returncode == 0, result.stderr
+    assert "actions greedy (argmax)" in (tmp_path / "table1_arrival.md").read_text()
+    assert (runs_dir / "intersection__ic3net__0" / "eval_greedy_2.json").exists()
+
+
+@pytest.mark.parametrize("flags, expected", [
+    (["--episodes", "0"], "--episodes must be a positive integer"),
+    (["--runs", "/no/such/folder"], "no such folder"),
+])
+def test_bad_flags_exit_2(flags, expected):
+    result = run_script("evaluate.py", *flags)
+    assert result.returncode == 2
+    assert len(result.stderr.strip().splitlines()) == 1 and expected in result.stderr
+
+
+# ---------------------------------------------------------------------------------------------
+# Definitions (in-process, no training)
+# ---------------------------------------------------------------------------------------------
+def test_graph_density_counts_possible_directed_links():
+    """3 CAVs; 0-1 and 1-2 in range, 0-2 not: 4 possible directed links. Agent 1 hears 0 and 2,
+    agent 0 hears nobody, agent 2 hears 1: 3 of 4 used; the diagonal never counts."""
+    comm = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], dtype=bool)[None]
+    adjacency = np.array([[0, 0, 0], [1, 1, 1], [0, 1, 0]], dtype=bool)[None, None]
+    used, possible, outside = train.link_counts(adjacency, comm)
+    assert used.tolist() == [[3]] and possible.tolist() == [4] and outside.tolist() == [[0]]
+    adjacency[0, 0, 0, 2] = True  # 0 hears 2, out of range: reported as a violation
+    assert train.link_counts(adjacency, comm)[2].tolist() == [[1]]
+
+
+def test_cells_are_mean_and_sample_std_over_seeds():
+    assert evaluate.cell([10.0, 20.0, 30.0]) == "20.0 ± 10.0 (n=3)"
+    assert evaluate.cell([42.0]) == "42.0 (n=1)"
+    assert evaluate.cell([]) == "-"
+    assert evaluate.cell([0.4, None], digits=2) == "0.40 (n=1)"  # No-Comm has no density
+
+
+def fake_result(scenario, method, seed, arrival, n_agents=None, horizon=2, scheduler=True, density=0.5):
+    return {"run": f"{scenario}__{method}__{seed}", "scenario": scenario, "method": method, "seed": seed,
+            "n_agents": n_agents or evaluate.default_n(scenario), "horizon": horizon, "scheduler": scheduler,
+            "trained_episodes": 1000, "mode": "sampled", "episodes": 100, "eval_seeds": "", "arrival_rate": arrival,
+            "collision_rate": 100.0 - arrival, "team_return": 0.0, "graph_density": density, "links_outside_range": 0}
+
+
+def test_tables_are_built_from_whatever_runs_exist(tmp_path):
+    results = [fake_result("merge", "intnet", s, a) for s, a in ((0, 90.0), (1, 80.0))]
+    results += [fake_result("merge", "intnet", 0, 50.0, horizon=4)]
+    results += [fake_result("intersection", "intnet", 0, 70.0, scheduler=False, density=1.0)]
+    results += [fake_result("intersection", "ic3net", 0, 60.0, n_agents=8)]
+    args = evaluate.Args(results=str(tmp_path))
+    evaluate.make_tables(results, args)
+    with open(tmp_path / "table1_arrival.csv") as fh:
+        cell = next(r for r in csv.DictReader(fh) if r["method"] == "intnet" and r["scenario"] == "merge")
+    assert float(cell["mean"]) == 85.0 and np.isclose(float(cell["std"]), np.std([90, 80], ddof=1))
+    assert cell["n_seeds"] == "2"  # the H = 4 run is not a main-setting run
+    fig8 = (tmp_path / "fig8_horizon.md").read_text()
+    assert "| 2 | 85.0 ± 7.1 (n=2) |" in fig8 and "| 4 | 50.0 (n=1) |" in fig8 and "H=6" in fig8
+    table3 = (tmp_path / "table3_scheduler.md").read_text()
+    assert "| No Scheduler | 1.00 (n=1) | 70.0 (n=1) |" in table3 and "missing runs: Scheduler" in table3
+    table2 = (tmp_path / "table2_scalability.md").read_text()
+    assert "| 8 | - | 40.0 (n=1) |" in table2
+
+
+def test_fig7_moments_entering_and_leaving():
+    """Entering: the earliest step with the most possible links; leaving: the last with any."""
+    possible_per_step = [2, 6, 6, 4, 2, 0]
+    comm = np.zeros((6, 3, 3), dtype=bool)
+    pairs = [(0, 1), (1, 0), (1, 2), (2, 1), (0, 2), (2, 0)]
+    for t, k in enumerate(possible_per_step):
+        for i, j in pairs[:k]:
+            comm[t, i, j] = True
+    episode = {"comm_mask": comm, "adjacency": np.zeros((6, 2, 3, 3), dtype=bool)}
+    assert evaluate.communication_moments(episode) == (1, 4)

@@ -1,0 +1,800 @@
+"""Training script of IntNet and its baselines (paper §III-C): synchronous A2C on whole episodes.
+
+One file, read top to bottom (CleanRL style):
+  1. `Args`        the whole configuration, one documented field each; `--help` is built from it.
+  2. rollout       `run_episode` plays one whole episode at B=1 without gradients and records
+                   everything the learner needs (it is shared with evaluate.py).
+  3. workers       a `multiprocessing` Pool; each worker holds its own env and a CPU copy of the
+                   model and collects whole episodes until its share of `batch_size` env steps.
+  4. learner       packs the episodes into (B, T, N, ...) tensors, replays the forward pass with
+                   gradients using the rollout's recorded random draws, computes Eq. (7) + Eq. (6)
+                   and takes one optimiser step.
+  5. main loop     progress bar, CSV + TensorBoard logs, atomic checkpoints, --resume, NaN guard.
+
+Shapes: B episodes (rows), T time steps, N agents (CAVs), O observation size, A actions,
+R communication rounds.
+
+Implementation details (paper Table V and IC3Net/MAGIC, whose trainer IntNet builds on):
+  1. each update uses whole episodes until >= batch_size (200) env steps are gathered, split
+     over the workers as in IC3Net (each collects whole episodes until its share);   collect_share
+  2. Monte-Carlo returns R_t = r_t + gamma R_{t+1}, gamma = 0.9, masked for finished
+     agents;                                                     compute_losses / discounted_returns
+  3. A2C, Eq. (7): advantage R - V (V detached), value loss weighted by value_coeff = 0.01,
+     summed over agent-steps and divided by the number of env steps (MAGIC); actor_critic_loss
+  4. the observation predictor f_obs is trained at the same time on the same transitions
+     (Eq. 6), masked to agents that act at t and have a real observation at t+1; compute_losses
+  5. model.reward_type picks the reward: "team" = infos["team_reward"] broadcast to every
+     agent, "individual" = the env's per-agent rewards;                        compute_losses
+  6. RMSprop(alpha=0.97, eps=1e-6) as MAGIC, lr 1e-4 as Table V; no gradient clipping and no
+     entropy bonus by default (MAGIC's defaults);                               make_optimizer
+  7. rollouts run the model without gradients; the learner replays them in one batched pass
+     with the recorded random draws (actions, gates, Gumbel noise), so gradients are those of
+     the exact rollout (replay_logprob_err in progress.csv checks it);              replay
+  8. seeds: training episode k uses env/torch seeds from SeedSequence([seed, k]) (< 10**9);
+     evaluation episode i uses env seed 10**9 + i, so the two never overlap;  episode_seeds
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import importlib
+import json
+import math
+import multiprocessing
+import os
+import random
+import signal
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+
+METHODS = {
+    # --method -> (module, class). The training loop below never looks at the method name again.
+    "intnet": ("intnet", "IntNet"),
+    "magic": ("baselines", "MAGIC"),
+    "ic3net": ("baselines", "IC3Net"),
+    "commnet": ("baselines", "CommNet"),
+    "nocomm": ("baselines", "NoComm"),
+}
+SCENARIO_NAMES = ("highway", "intersection", "merge")
+HORIZONS = range(1, 7)  # Fig. 8 explores H = 1..6
+OPTIMIZERS = ("rmsprop", "adam")
+EVAL_SEED_OFFSET = 10**9
+"""Evaluation episode i uses env seed EVAL_SEED_OFFSET + i; training env seeds are < 10**9."""
+EXIT_BAD_ARGS, EXIT_NONFINITE, EXIT_INTERRUPTED = 2, 3, 130
+
+
+@dataclass
+class Args:
+    scenario: str = "highway"
+    """scenario of env.py (Table IV): highway | intersection | merge"""
+    method: str = "intnet"
+    """intnet | magic | ic3net | commnet | nocomm (model classes of intnet.py / baselines.py)"""
+    seed: int = 0
+    """run seed: model init and every training episode's env and torch seeds derive from it"""
+    episodes: int = 5000
+    """training budget in episodes (whole episodes, as the paper counts them); the run stops at
+    the first update that reaches it"""
+    workers: int = 0
+    """rollout worker processes (0 = one per CPU core)"""
+    horizon: int = 2
+    """IntNet prediction horizon H (1..6, Fig. 8); ignored by the baselines"""
+    no_scheduler: bool = False
+    """switch the learned scheduler off: fully connected within comm range (Table III)"""
+    n_agents: Optional[int] = None
+    """number of CAVs (default: the scenario's, Table IV; Table II uses 2..10 in the intersection)"""
+    out: str = "runs"
+    """parent folder of the run folder <out>/<scenario>__<method>[-n<N>][-H<h>][-nosched]__<seed>/ (suffixes only
+    for non-default settings)"""
+    resume: Optional[str] = None
+    """run folder (or its checkpoint.pt) to continue exactly; --episodes may raise the budget"""
+    batch_size: int = 200
+    """env steps per update (Table V); whole episodes are collected until at least this many"""
+    lr: float = 1e-4
+    """learning rate (Table V: 0.0001)"""
+    optimizer: str = "rmsprop"
+    """rmsprop (MAGIC's: alpha 0.97, eps 1e-6) | adam"""
+    gamma: float = 0.9
+    """discount factor of the Monte-Carlo returns (Table V)"""
+    value_coeff: float = 0.01
+    """lambda of Eq. (7), weight of the value loss (Table V)"""
+    entropy_coeff: float = 0.0
+    """entropy bonus weight (0 = off, as in IC3Net/MAGIC; the paper names none)"""
+    obs_loss_coeff: float = 1.0
+    """weight of the observation-prediction loss Eq. (6) when the model predicts (IntNet)"""
+    max_grad_norm: float = 0.0
+    """clip the gradient norm to this value (0 = no clipping, as in MAGIC)"""
+    learner_threads: int = 1
+    """torch threads of the learner process (its many small ops run slower with more on 2 cores)"""
+    checkpoint_every: int = 500
+    """write runs/.../checkpoint.pt every this many episodes (and always at the end)"""
+    run_name: Optional[str] = None
+    """run folder name (default: see --out)"""
+    tensorboard: bool = True
+    """TensorBoard events are written beside progress.csv; --no-tensorboard skips them"""
+    debug_nan_at_update: int = -1
+    """test hook: make the loss NaN at this update (1-based) to exercise the NaN guard (-1 = off)"""
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line: argparse built from the dataclass, so `--help` is the field docstrings.
+# ----------------------------------------------------------------------------------------------
+def _field_docs(cls) -> dict[str, str]:
+    """The docstring written under each dataclass field (read from the source, as tyro does)."""
+    import ast
+    import inspect
+    import textwrap
+
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body, docs = tree.body[0].body, {}
+    for node, nxt in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
+            docs[node.target.id] = " ".join(str(nxt.value.value).split())
+    return docs
+
+
+class OneLineErrorParser(argparse.ArgumentParser):
+    """argparse that reports a bad flag as one line (no usage block) and exits with code 2."""
+
+    def error(self, message):
+        self.exit(EXIT_BAD_ARGS, f"{self.prog}: error: {message} (see --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = OneLineErrorParser(
+        description=__doc__.split("\n")[0],
+        epilog=f"Training episode k uses env/torch seeds drawn from SeedSequence([seed, k]) (env seeds "
+        f"< 10**9); evaluate.py uses env seeds >= {EVAL_SEED_OFFSET}, so the two never overlap.",
+    )
+    docs = _field_docs(Args)
+    choices = {"scenario": SCENARIO_NAMES, "method": tuple(METHODS), "horizon": tuple(HORIZONS), "optimizer": OPTIMIZERS}
+    for f in dataclasses.fields(Args):
+        flag = "--" + f.name.replace("_", "-")
+        if f.type in (bool, "bool"):
+            if f.default:  # a switch that is on by default is turned off with --no-<name>
+                parser.add_argument("--no-" + f.name.replace("_", "-"), dest=f.name, action="store_false", help=docs[f.name])
+            else:
+                parser.add_argument(flag, action="store_true", help=docs[f.name])
+            continue
+        kind = {"int": int, "float": float, "str": str}[str(f.type).replace("Optional[", "").rstrip("]")]
+        shown = "" if f.default is None else f" (default: {f.default})"
+        parser.add_argument(flag, type=kind, default=f.default, choices=choices.get(f.name), help=docs[f.name] + shown)
+    return parser
+
+
+def parse_args(argv=None) -> tuple[Args, set]:
+    """Parse and validate every flag before any work starts (bad flag -> one line, exit code 2).
+
+    Returns the Args and the set of fields given explicitly on the command line (for --resume).
+    """
+    parser = build_parser()
+    args = Args(**vars(parser.parse_args(argv)))
+    for action in parser._actions:
+        action.default = argparse.SUPPRESS
+    explicit = set(vars(parser.parse_args(argv)))
+    problems = []
+    for name in ("episodes", "batch_size", "checkpoint_every", "learner_threads"):
+        if getattr(args, name) <= 0:
+            problems.append(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
+    if args.workers < 0:
+        problems.append(f"--workers must be >= 0 (0 = one per core), got {args.workers}")
+    if args.n_agents is not None and args.n_agents < 1:
+        problems.append(f"--n-agents must be a positive integer, got {args.n_agents}")
+    if not args.lr > 0:
+        problems.append(f"--lr must be positive, got {args.lr}")
+    if not 0.0 <= args.gamma <= 1.0:
+        problems.append(f"--gamma must be in [0, 1], got {args.gamma}")
+    if problems:
+        parser.error("; ".join(problems))
+    return args, explicit
+
+
+# ----------------------------------------------------------------------------------------------
+# Model and environment construction (the only place that knows about methods).
+# ----------------------------------------------------------------------------------------------
+def model_config(args: Args):
+    """intnet.IntNetConfig from Table V defaults with this run's overrides."""
+    import intnet
+
+    wanted = dict(batch_size=args.batch_size, learning_rate=args.lr, gamma=args.gamma, value_coeff=args.value_coeff,
+                  horizon=args.horizon, use_scheduler=not args.no_scheduler)
+    names = {f.name for f in dataclasses.fields(intnet.IntNetConfig)}
+    return intnet.IntNetConfig(**{k: v for k, v in wanted.items() if k in names})
+
+
+def available_cores() -> int:
+    """CPU cores this process may use (the affinity mask where the OS has one)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def build_model(method: str, obs_dim: int, n_actions: int, cfg):
+    module, cls = METHODS[method]
+    return getattr(importlib.import_module(module), cls)(obs_dim, n_actions, cfg)
+
+
+def env_kwargs(args: Args) -> dict:
+    return dict(scenario=args.scenario, n_cavs=args.n_agents)
+
+
+def make_env(scenario: str, n_cavs=None, render_mode=None):
+    import env as env_module
+
+    return env_module.make_env(scenario, n_cavs=n_cavs, render_mode=render_mode)
+
+
+def episode_seeds(run_seed: int, episode_index: int) -> tuple[int, int]:
+    """(env seed, torch seed) of training episode `episode_index`; env seeds stay below 10**9."""
+    env_word, torch_word = np.random.SeedSequence([run_seed, episode_index]).generate_state(2, dtype=np.uint64)
+    return int(env_word % EVAL_SEED_OFFSET), int(torch_word % 2**63)
+
+
+def eval_seeds(episode_index: int) -> tuple[int, int]:
+    """(env seed, torch seed) of evaluation episode i: env seed 10**9 + i, shared by all runs."""
+    torch_word = np.random.SeedSequence([EVAL_SEED_OFFSET, episode_index]).generate_state(1, dtype=np.uint64)[0]
+    return EVAL_SEED_OFFSET + episode_index, int(torch_word % 2**63)
+
+
+# ----------------------------------------------------------------------------------------------
+# Rollout: one whole episode at B=1, no gradients; everything the learner needs is recorded.
+# ----------------------------------------------------------------------------------------------
+def _stack_agents(values: dict, agents, shape, dtype):
+    """dict agent -> value into an array with the agents on axis 0 (zeros for absent agents)."""
+    out = np.zeros((len(agents),) + shape, dtype=dtype)
+    present = np.zeros(len(agents), dtype=bool)
+    for i, a in enumerate(agents):
+        if a in values:
+            out[i], present[i] = values[a], True
+    return out, present
+
+
+def link_counts(adjacency: np.ndarray, comm_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Graph density ingredients of one episode.
+
+    adjacency (T, R, N, N) 0/1, [t, r, i, j] = 1 when i received from j in round r at step t;
+    comm_mask (T, N, N) bool, possible links (both agents active and within comm range).
+    Returns (used (T, R), possible (T,), outside (T, R)): off-diagonal links received, possible
+    directed links, and links received that the comm range / active mask forbids (must be 0).
+    """
+    off_diag = ~np.eye(comm_mask.shape[-1], dtype=bool)
+    used = (adjacency.astype(bool) & off_diag).sum(axis=(-1, -2))
+    possible = (comm_mask & off_diag).sum(axis=(-1, -2))
+    outside = (adjacency.astype(bool) & ~comm_mask[:, None] & off_diag).sum(axis=(-1, -2))
+    return used, possible, outside
+
+
+def run_episode(env, model, env_seed: int, torch_seed: int, greedy: bool = False, on_step=None) -> dict:
+    """Play one whole episode with the model at B=1 without gradients (torch.inference_mode).
+
+    Returns numpy arrays (T = episode length, N = CAVs, O = obs size, R = comm rounds):
+      obs (T+1, N, O) float32    observation before each step and the final one (zeros if absent)
+      obs_valid (T+1, N) bool    the env returned an observation for this agent at that time
+      active (T, N) bool         agent acted at step t (in env.agents before the step)
+      next_alive (T, N) bool     agent acted at t and was neither terminated nor absent after it
+      comm_mask (T, N, N) bool   env.comm_mask the decision at t was taken with
+      actions (T, N) int64, log_prob (T, N) float32, rewards (T, N) float32, team_reward (T,) float32
+      adjacency (T, R, N, N) bool  links used in each comm round (R = 0 for No-Comm)
+      draws dict[str, (T, ...)]  the model's out.draws, B axis removed, to replay the exact rollout
+      metrics dict               env.episode_metrics plus graph-density counts
+    `on_step(env, t, out, comm_mask, active)`, if given, is called before each env.step (render).
+    """
+    torch.manual_seed(torch_seed)
+    agents = list(env.possible_agents)
+    obs_dim = env.observation_space(agents[0]).shape[0]
+    obs_dict, _ = env.reset(seed=env_seed)
+    obs, valid = _stack_agents(obs_dict, agents, (obs_dim,), np.float32)
+    record = {k: [] for k in ("active", "next_alive", "comm_mask", "actions", "log_prob", "rewards", "team_reward", "adjacency")}
+    obs_list, valid_list, draws_list = [obs], [valid], []
+    state = model.initial_state(1, len(agents))
+    t = 0
+    with torch.inference_mode():  # no autograd bookkeeping at all (faster than no_grad)
+        while env.agents:
+            active = np.array([a in env.agents for a in agents])
+            comm = np.asarray(env.comm_mask, dtype=bool).copy()
+            out, state = model(torch.from_numpy(obs)[None], state, torch.from_numpy(comm)[None],
+                               torch.from_numpy(active)[None], greedy=greedy)
+            if on_step is not None:
+                on_step(env, t, out, comm, active)
+            action = out.action[0].numpy()
+            obs_dict, rewards, terms, truncs, infos = env.step({a: int(action[i]) for i, a in enumerate(agents) if active[i]})
+            obs, valid = _stack_agents(obs_dict, agents, (obs_dim,), np.float32)
+            terminated, _ = _stack_agents(terms, agents, (), bool)
+            team = next(iter(infos.values()))["team_reward"]
+            record["active"].append(active)
+            record["next_alive"].append(active & valid & ~terminated)
+            record["comm_mask"].append(comm)
+            record["actions"].append(action.astype(np.int64))
+            record["log_prob"].append(out.log_prob[0].numpy().astype(np.float32))
+            record["rewards"].append(_stack_agents(rewards, agents, (), np.float32)[0])
+            record["team_reward"].append(np.float32(team))
+            adj = [a[0].numpy() > 0.5 for a in out.adjacency]
+            record["adjacency"].append(np.stack(adj) if adj else np.zeros((0, len(agents), len(agents)), dtype=bool))
+            draws_list.append({k: v[0].numpy() for k, v in out.draws.items()})
+            obs_list.append(obs)
+            valid_list.append(valid)
+            t += 1
+    episode = {k: np.stack(v) for k, v in record.items()}
+    episode["obs"], episode["obs_valid"] = np.stack(obs_list), np.stack(valid_list)
+    episode["draws"] = {k: np.stack([d[k] for d in draws_list]) for k in draws_list[0]}
+    used, possible, outside = link_counts(episode["adjacency"], episode["comm_mask"])
+    metrics = dict(env.episode_metrics)
+    metrics.update(links_used=int(used.sum()), links_possible=int(possible.sum() * used.shape[1]),
+                   links_outside_range=int(outside.sum()), comm_rounds=int(used.shape[1]))
+    episode["metrics"] = metrics
+    return episode
+
+
+# ----------------------------------------------------------------------------------------------
+# Workers: a multiprocessing Pool; each process keeps its env and a CPU copy of the model.
+# ----------------------------------------------------------------------------------------------
+_worker: dict = {}
+
+
+def build_env_and_model(method: str, env_spec: dict, cfg_dict: dict, state_dict: Optional[dict] = None):
+    """One env and one model (weights from `state_dict`, numpy arrays, if given) for rollouts."""
+    import intnet
+
+    env = make_env(env_spec["scenario"], n_cavs=env_spec.get("n_cavs"), render_mode=env_spec.get("render_mode"))
+    agent = env.possible_agents[0]
+    model = build_model(method, env.observation_space(agent).shape[0], env.action_space(agent).n, intnet.IntNetConfig(**cfg_dict))
+    if state_dict is not None:
+        model.load_state_dict({k: torch.from_numpy(v) for k, v in state_dict.items()})
+    model.eval()
+    return env, model
+
+
+def init_worker(method: str, env_spec: dict, cfg_dict: dict, state_dict: Optional[dict] = None) -> None:
+    """Pool initializer: one thread, ignore Ctrl-C (the learner handles it), build env + model."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    torch.set_num_threads(1)
+    env, model = build_env_and_model(method, env_spec, cfg_dict, state_dict)
+    _worker.update(env=env, model=model)
+
+
+def collect_share(task: tuple) -> list[dict]:
+    """IC3Net's scheme: play whole episodes until this worker's share of the batch's env steps.
+
+    task = (state_dict as numpy arrays, run seed, first episode index, index stride, step share).
+    This worker slot's episodes have indices first, first + stride, ... (stride = number of
+    worker slots), so every training episode index is used once and seeds depend only on it.
+    """
+    state_dict, run_seed, first_index, stride, share = task
+    model = _worker["model"]
+    model.load_state_dict({k: torch.from_numpy(v) for k, v in state_dict.items()})
+    episodes, steps, index = [], 0, first_index
+    while steps < share:
+        episode = run_episode(_worker["env"], model, *episode_seeds(run_seed, index))
+        episode["index"] = index
+        episodes.append(episode)
+        steps += len(episode["actions"])
+        index += stride
+    return episodes
+
+
+def eval_episode(task: tuple) -> dict:
+    """Evaluation episode i with the worker's model (evaluate.py): seeds from eval_seeds(i)."""
+    i, greedy = task
+    episode = run_episode(_worker["env"], _worker["model"], *eval_seeds(i), greedy=greedy)
+    episode["index"] = i
+    return episode
+
+
+def numpy_state_dict(model) -> dict:
+    return {k: v.detach().cpu().numpy().copy() for k, v in model.state_dict().items()}
+
+
+# ----------------------------------------------------------------------------------------------
+# Learner: pad episodes, replay the forward pass with gradients, Eq. (7) + Eq. (6).
+# ----------------------------------------------------------------------------------------------
+def pack_episodes(episodes: list[dict]) -> dict:
+    """Pack whole episodes end to end into rows of a (B, C, ...) batch for one batched replay.
+
+    An episode of T steps takes T + 1 slots of a row: its T steps, then one "gap" slot where no
+    agent is active and whose observation is the episode's final one (the target of Eq. (6) at its
+    last step). The gap also stops the Monte-Carlo returns of one episode from reaching into the
+    next, and `starts` marks the slots where the recurrent state is reset to initial_state. Rows
+    are filled first-fit, longest episode first, with C = longest episode + 1, so the many short
+    episodes of early training share rows instead of each padding to the longest one.
+
+    Returns tensors: obs (B, C+1, N, O); active, next_alive, actions, log_prob, rewards (B, C, N);
+    comm_mask (B, C, N, N); team_reward (B, C); starts (B, C) bool; draws {key: (B, C, ...)};
+    env_steps (int) and layout [(row, first slot)] per episode, in the order given.
+    """
+    lengths = [len(e["actions"]) for e in episodes]
+    capacity = max(lengths) + 1
+    rows, layout = [], [None] * len(episodes)
+    for k in sorted(range(len(episodes)), key=lambda k: -lengths[k]):  # first-fit decreasing
+        need = lengths[k] + 1
+        row = next((r for r, used in enumerate(rows) if used + need <= capacity), None)
+        if row is None:
+            rows.append(0)
+            row = len(rows) - 1
+        layout[k] = (row, rows[row])
+        rows[row] += need
+    B = len(rows)
+
+    def pack(get, extra=0):
+        arrays = [get(e) for e in episodes]
+        out = np.zeros((B, capacity + extra) + arrays[0].shape[1:], dtype=arrays[0].dtype)
+        for (row, first), a in zip(layout, arrays):
+            out[row, first: first + len(a)] = a
+        return torch.from_numpy(out)
+
+    keys = ("active", "next_alive", "comm_mask", "actions", "log_prob", "rewards", "team_reward")
+    batch = {k: pack(lambda e, k=k: e[k]) for k in keys}
+    batch["obs"] = pack(lambda e: e["obs"], extra=1)  # T + 1 observations: the last lands in the gap slot
+    batch["draws"] = {k: pack(lambda e, k=k: e["draws"][k]) for k in episodes[0]["draws"]}
+    starts = np.zeros((B, capacity), dtype=bool)
+    for row, first in layout:
+        starts[row, first] = True
+    batch["starts"] = torch.from_numpy(starts)
+    batch["env_steps"], batch["layout"] = sum(lengths), layout
+    return batch
+
+
+def replay(model, batch: dict):
+    """Recompute the rollout's forward pass with gradients, all rows at once, draws replayed.
+
+    The recurrent state is reset to model.initial_state wherever an episode starts in a row.
+    Returns (B, C, N) log_prob, entropy, value and (B, C, N, O) predicted next obs (or None).
+    """
+    B, C, N = batch["active"].shape
+    initial = model.initial_state(B, N)
+    state = initial
+    log_prob, entropy, value, predicted = [], [], [], []
+    for t in range(C):
+        if t > 0 and batch["starts"][:, t].any():  # a new episode begins in some rows: fresh state there
+            reset = batch["starts"][:, t]
+            state = {k: torch.where(reset.view(-1, *[1] * (v.dim() - 1)), initial[k], v) for k, v in state.items()}
+        out, state = model(batch["obs"][:, t], state, batch["comm_mask"][:, t], batch["active"][:, t],
+                           draws={k: v[:, t] for k, v in batch["draws"].items()})
+        log_prob.append(out.log_prob)
+        entropy.append(out.entropy)
+        value.append(out.value)
+        if out.predicted_next_obs is not None:
+            predicted.append(out.predicted_next_obs)
+    stack = lambda xs: torch.stack(xs, dim=1)  # noqa: E731
+    return stack(log_prob), stack(entropy), stack(value), (stack(predicted) if predicted else None)
+
+
+def compute_losses(model, batch: dict, args: Args) -> dict:
+    """Eq. (7) actor-critic loss (+ Eq. (6) observation-prediction loss when the model predicts)."""
+    import intnet
+
+    log_prob, entropy, value, predicted = replay(model, batch)
+    mask = batch["active"].float()
+    if model.reward_type == "team":  # cooperative team reward, broadcast to every agent
+        rewards = batch["team_reward"][:, :, None].expand_as(mask)
+    else:  # per-agent rewards
+        rewards = batch["rewards"]
+    returns = intnet.discounted_returns(rewards * mask, mask, args.gamma)
+    ac_loss = intnet.actor_critic_loss(log_prob, value, returns, mask, args.value_coeff)
+    losses = {"ac_loss": ac_loss, "entropy": (entropy * mask).sum() / mask.sum().clamp(min=1)}
+    loss = ac_loss - args.entropy_coeff * losses["entropy"]
+    if predicted is not None:  # f_obs against the real next observation, where one exists
+        losses["obs_loss"] = intnet.obs_prediction_loss(predicted, batch["obs"][:, 1:], batch["next_alive"])
+        loss = loss + args.obs_loss_coeff * losses["obs_loss"]
+    losses["loss"] = loss
+    losses["replay_logprob_err"] = ((log_prob.detach() - batch["log_prob"]).abs() * mask).max()
+    return losses
+
+
+def make_optimizer(model, args: Args):
+    if args.optimizer == "rmsprop":
+        return torch.optim.RMSprop(model.parameters(), lr=args.lr, alpha=0.97, eps=1e-6)
+    return torch.optim.Adam(model.parameters(), lr=args.lr)
+
+
+# ----------------------------------------------------------------------------------------------
+# Run folder, checkpoints, logs.
+# ----------------------------------------------------------------------------------------------
+def default_run_name(args: Args, default_n_cavs: int) -> str:
+    variant = ""
+    if args.n_agents is not None and args.n_agents != default_n_cavs:
+        variant += f"-n{args.n_agents}"
+    if args.horizon != 2:
+        variant += f"-H{args.horizon}"
+    if args.no_scheduler:
+        variant += "-nosched"
+    return f"{args.scenario}__{args.method}{variant}__{args.seed}"
+
+
+def rng_states() -> dict:
+    return {"python": random.getstate(), "numpy": np.random.get_state(), "torch": torch.get_rng_state()}
+
+
+def set_rng_states(states: dict) -> None:
+    random.setstate(states["python"])
+    np.random.set_state(states["numpy"])
+    torch.set_rng_state(states["torch"])
+
+
+def save_checkpoint(path: str, payload: dict) -> None:
+    """Atomic: write a temporary file in the same folder, then os.replace (a kill never corrupts)."""
+    tmp = f"{path}.tmp{os.getpid()}"
+    torch.save(payload, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str) -> dict:
+    if os.path.isdir(path):
+        path = os.path.join(path, "checkpoint.pt")
+    # weights_only=False: the checkpoint holds RNG states and the config (our own file, trusted)
+    return torch.load(path, map_location="cpu", weights_only=False)
+
+
+CSV_FIELDS = ["update", "episodes", "env_steps", "wall_s", "arrival_rate", "collision_rate", "team_return",
+              "episode_len", "loss", "ac_loss", "obs_loss", "entropy", "grad_norm", "graph_density",
+              "graph_density_step_mean", "links_outside_range", "replay_logprob_err", "collect_s", "learn_s",
+              "episodes_per_s", "env_steps_per_s"]
+
+
+def update_stats(episodes: list[dict]) -> dict:
+    """Per-update metrics: arrival/collision rates (%), team return, graph density.
+
+    graph_density: links received / possible directed links (active, in-range pairs), pooled over
+    every step and round of the update's episodes; graph_density_step_mean: the same ratio per
+    (episode, step, round) with at least one possible link, averaged. NaN for No-Comm.
+    """
+    metrics = [e["metrics"] for e in episodes]
+    used = sum(m["links_used"] for m in metrics)
+    possible = sum(m["links_possible"] for m in metrics)
+    ratios = []
+    for e in episodes:
+        u, p, _ = link_counts(e["adjacency"], e["comm_mask"])
+        if u.shape[1]:
+            ratios.extend((u[p > 0] / p[p > 0, None]).ravel().tolist())
+    return {
+        "arrival_rate": 100.0 * np.mean([m["arrived_all"] for m in metrics]),
+        "collision_rate": 100.0 * np.mean([m["collided"] for m in metrics]),
+        "team_return": float(np.mean([m["team_return"] for m in metrics])),
+        "episode_len": float(np.mean([m["steps"] for m in metrics])),
+        "graph_density": used / possible if possible and metrics[0]["comm_rounds"] else float("nan"),
+        "graph_density_step_mean": float(np.mean(ratios)) if ratios else float("nan"),
+        "links_outside_range": sum(m["links_outside_range"] for m in metrics),
+    }
+
+
+def throughput(progress_csv: str, skip_updates: int = 1) -> dict:
+    """Training throughput of a run from its progress.csv (for bench.py and the README).
+
+    Skips the first `skip_updates` updates (they include the worker processes' start-up).
+    env_steps_per_s: env steps / wall time (collection, learning, logging, checkpoints all in);
+    learn_fraction: learning time (packing, forward, backward, optimiser) / wall time.
+    """
+    with open(progress_csv) as fh:
+        rows = list(csv.DictReader(fh))
+    if len(rows) <= skip_updates:
+        raise ValueError(f"{progress_csv}: needs more than {skip_updates} updates, has {len(rows)}")
+    used = rows[skip_updates:]
+    collect = sum(float(r["collect_s"]) for r in used)
+    learn = sum(float(r["learn_s"]) for r in used)
+    before = rows[skip_updates - 1] if skip_updates else {"env_steps": 0, "wall_s": 0.0}
+    steps = int(rows[-1]["env_steps"]) - int(before["env_steps"])
+    wall = float(rows[-1]["wall_s"]) - float(before["wall_s"])
+    return {"updates": len(used), "env_steps": steps, "wall_s": wall, "collect_s": collect, "learn_s": learn,
+            "env_steps_per_s": steps / wall, "learn_fraction": learn / wall}
+
+
+class NonFiniteLoss(RuntimeError):
+    pass
+
+
+def _raise_keyboard_interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
+# ----------------------------------------------------------------------------------------------
+# Main loop.
+# ----------------------------------------------------------------------------------------------
+def resolve_resume(args: Args, explicit: set) -> tuple[Args, dict]:
+    """Continue a run: its saved config wins; only --episodes (the budget) may change."""
+    ckpt = load_checkpoint(args.resume)
+    saved = Args(**ckpt["config"])
+    for name in sorted(explicit - {"resume", "episodes"}):
+        if getattr(args, name) != getattr(saved, name):
+            raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)} conflicts with the "
+                             f"resumed run's value {getattr(saved, name)}; only --episodes may change on --resume")
+    if "episodes" in explicit:
+        saved.episodes = args.episodes
+    saved.resume = args.resume
+    return saved, ckpt
+
+
+def train(args: Args, explicit: frozenset = frozenset()) -> int:
+    """Run (or continue) one training run; returns the process exit code."""
+    import intnet
+    import env as env_module
+
+    ckpt = None
+    if args.resume is not None:
+        ckpt_file = os.path.join(args.resume, "checkpoint.pt") if os.path.isdir(args.resume) else args.resume
+        if not os.path.isfile(ckpt_file):
+            print(f"train.py: error: --resume {args.resume}: no checkpoint.pt there (give a run folder or its checkpoint)",
+                  file=sys.stderr)
+            return EXIT_BAD_ARGS
+        try:
+            args, ckpt = resolve_resume(args, set(explicit))
+        except ValueError as err:
+            print(f"train.py: error: {err}", file=sys.stderr)
+            return EXIT_BAD_ARGS
+    # Build one env first: a CAV count the scenario does not support fails here, before any work.
+    try:
+        probe = make_env(args.scenario, n_cavs=args.n_agents)
+    except ValueError as err:
+        print(f"train.py: error: {err}", file=sys.stderr)
+        return EXIT_BAD_ARGS
+    agent0 = probe.possible_agents[0]
+    obs_dim, n_actions = int(probe.observation_space(agent0).shape[0]), int(probe.action_space(agent0).n)
+    n_agents = len(probe.possible_agents)
+    probe.close()
+    workers = args.workers or available_cores()
+    if ckpt is not None:
+        run_dir = os.path.dirname(os.path.abspath(args.resume)) if os.path.isfile(args.resume) else os.path.abspath(args.resume)
+    else:
+        default_n = env_module.SCENARIOS[args.scenario]["n_cavs"]
+        run_dir = os.path.join(args.out, args.run_name or default_run_name(args, default_n))
+    ckpt_path = os.path.join(run_dir, "checkpoint.pt")
+    if ckpt is None and os.path.exists(ckpt_path):
+        print(f"train.py: error: {run_dir} already holds a run; continue it with --resume {run_dir}, "
+              f"or pick another --run-name/--out", file=sys.stderr)
+        return EXIT_BAD_ARGS
+    os.makedirs(run_dir, exist_ok=True)
+
+    torch.set_num_threads(args.learner_threads)
+    signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)  # `kill` / a scheduler's stop: same clean path as Ctrl-C
+    # Seeding (learner side): python, numpy, torch. Rollout seeds derive from (seed, episode index).
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    cfg = model_config(args)
+    model = build_model(args.method, obs_dim, n_actions, cfg)
+    optimizer = make_optimizer(model, args)
+    progress = dict(episodes=0, updates=0, env_steps=0, wall_s=0.0, slot_episodes=[0] * workers)
+    if ckpt is not None:
+        model.load_state_dict(ckpt["model"])
+        optimizer.load_state_dict(ckpt["optimizer"])
+        progress = ckpt["progress"]
+        set_rng_states(ckpt["rng"])
+        workers = len(progress["slot_episodes"])  # episode indices interleave over the saved slot count
+    config = {"args": dataclasses.asdict(args), "model_config": dataclasses.asdict(cfg), "workers": workers,
+              "obs_dim": obs_dim, "n_actions": n_actions, "n_agents": n_agents, "model_class": ".".join(METHODS[args.method]),
+              "reward_type": model.reward_type, "torch": torch.__version__}
+    with open(os.path.join(run_dir, "config.json"), "w") as fh:
+        json.dump(config, fh, indent=2)
+
+    def checkpoint_payload() -> dict:
+        return {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "config": dataclasses.asdict(args),
+                "model_config": dataclasses.asdict(cfg), "method": args.method, "obs_dim": obs_dim,
+                "n_actions": n_actions, "n_agents": n_agents, "episodes": progress["episodes"],
+                "progress": {k: (list(v) if isinstance(v, list) else v) for k, v in progress.items()}, "rng": rng_states()}
+
+    # Logs: on resume, drop rows logged after the checkpoint so the CSV continues exactly.
+    csv_path = os.path.join(run_dir, "progress.csv")
+    rows = []
+    if ckpt is not None and os.path.exists(csv_path):
+        with open(csv_path) as fh:
+            rows = [r for r in csv.DictReader(fh) if int(r["update"]) <= progress["updates"]]
+    with open(csv_path, "w", newline="") as fh:
+        writer = csv.DictWriter(fh, CSV_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    tb = None
+    if args.tensorboard:
+        from torch.utils.tensorboard import SummaryWriter
+
+        # x axis = training episodes; on resume, events logged after the checkpoint are dropped
+        tb = SummaryWriter(run_dir, purge_step=progress["episodes"] + 1 if ckpt is not None else None)
+        tb.add_text("config", "```\n" + json.dumps(config, indent=2) + "\n```")
+
+    from tqdm import tqdm
+
+    pool = multiprocessing.get_context("spawn").Pool(
+        workers, initializer=init_worker, initargs=(args.method, env_kwargs(args), dataclasses.asdict(cfg)))
+    shares = [args.batch_size // workers + (w < args.batch_size % workers) for w in range(workers)]
+    recent = deque(maxlen=100)  # episode metrics for the live progress bar
+    bar = tqdm(total=args.episodes, initial=min(progress["episodes"], args.episodes), unit="ep", dynamic_ncols=True,
+               desc=f"{args.scenario}/{args.method}/s{args.seed}")
+    start, start_wall = time.time(), progress["wall_s"]
+    last_ckpt_episodes = progress["episodes"]
+    in_update = False
+    status = 0
+    try:
+        while progress["episodes"] < args.episodes:
+            # 1. Collect: every worker slot plays whole episodes until its share of batch_size steps.
+            t0 = time.time()
+            weights = numpy_state_dict(model)
+            tasks = [(weights, args.seed, progress["slot_episodes"][w] * workers + w, workers, shares[w]) for w in range(workers)]
+            per_slot = pool.map(collect_share, tasks, chunksize=1)
+            episodes = [e for slot in per_slot for e in slot]
+            t1 = time.time()
+
+            # 2. Learn: one A2C step on the whole batch (Eq. 7 + Eq. 6).
+            in_update = True
+            model.train()
+            batch = pack_episodes(episodes)
+            losses = compute_losses(model, batch, args)
+            loss = losses["loss"]
+            if args.debug_nan_at_update == progress["updates"] + 1:
+                loss = loss * float("nan")
+            if not torch.isfinite(loss):
+                raise NonFiniteLoss(f"loss is {loss.item()} at update {progress['updates'] + 1}")
+            optimizer.zero_grad()
+            loss.backward()
+            max_norm = args.max_grad_norm if args.max_grad_norm > 0 else float("inf")  # inf: measure, do not clip
+            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm)
+            if not torch.isfinite(grad_norm):
+                raise NonFiniteLoss(f"gradient norm is {grad_norm.item()} at update {progress['updates'] + 1}")
+            optimizer.step()
+            for w, slot in enumerate(per_slot):
+                progress["slot_episodes"][w] += len(slot)
+            progress["updates"] += 1
+            progress["episodes"] += len(episodes)
+            progress["env_steps"] += batch["env_steps"]
+            progress["wall_s"] = start_wall + time.time() - start
+            in_update = False
+            t2 = time.time()
+
+            # 3. Log: CSV row, TensorBoard scalars, progress bar.
+            stats = update_stats(episodes)
+            row = {"update": progress["updates"], "episodes": progress["episodes"], "env_steps": progress["env_steps"],
+                   "wall_s": round(progress["wall_s"], 3), **stats,
+                   **{k: float(v) for k, v in losses.items()}, "obs_loss": float(losses.get("obs_loss", float("nan"))),
+                   "grad_norm": float(grad_norm), "collect_s": round(t1 - t0, 4), "learn_s": round(t2 - t1, 4),
+                   "episodes_per_s": len(episodes) / (t2 - t0), "env_steps_per_s": batch["env_steps"] / (t2 - t0)}
+            with open(csv_path, "a", newline="") as fh:
+                csv.DictWriter(fh, CSV_FIELDS).writerow({k: row[k] for k in CSV_FIELDS})
+            if tb is not None:
+                for k in CSV_FIELDS[4:]:
+                    if not (isinstance(row[k], float) and math.isnan(row[k])):
+                        tb.add_scalar(f"train/{k}", row[k], progress["episodes"])
+            recent.extend(e["metrics"] for e in episodes)
+            bar.update(min(progress["episodes"], args.episodes) - bar.n)
+            bar.set_postfix({"ep/s": f"{len(episodes) / (t2 - t0):.1f}",
+                             "arrive%": f"{100 * np.mean([m['arrived_all'] for m in recent]):.0f}",
+                             "collide%": f"{100 * np.mean([m['collided'] for m in recent]):.0f}",
+                             "return": f"{np.mean([m['team_return'] for m in recent]):.2f}"})
+
+            # 4. Checkpoint every `checkpoint_every` episodes.
+            if progress["episodes"] // args.checkpoint_every > last_ckpt_episodes // args.checkpoint_every:
+                save_checkpoint(ckpt_path, checkpoint_payload())
+                last_ckpt_episodes = progress["episodes"]
+        save_checkpoint(ckpt_path, checkpoint_payload())
+    except NonFiniteLoss as err:
+        bar.close()
+        print(f"\ntrain.py: stopping: {err}. The model was not updated; the last good checkpoint "
+              f"({ckpt_path if os.path.exists(ckpt_path) else 'none written yet'}) is kept. "
+              f"Try a lower --lr or --max-grad-norm.", file=sys.stderr)
+        status = EXIT_NONFINITE
+    except KeyboardInterrupt:
+        bar.close()
+        if not in_update:  # between updates the state is consistent: save it so --resume continues from here
+            save_checkpoint(ckpt_path, checkpoint_payload())
+        print(f"\ntrain.py: interrupted at {progress['episodes']} episodes; checkpoint {ckpt_path} "
+              f"(continue with --resume {run_dir})", file=sys.stderr)
+        status = EXIT_INTERRUPTED
+    finally:
+        bar.close()
+        pool.terminate()
+        pool.join()
+        if tb is not None:
+            tb.close()
+    if status == 0:
+        print(f"done: {progress['episodes']} episodes, {progress['env_steps']} env steps in {progress['wall_s']:.0f} s; "
+              f"run folder {run_dir}")
+    return status
+
+
+def main(argv=None) -> int:
+    args, explicit = parse_args(argv)
+    return train(args, explicit)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
