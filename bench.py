@@ -197,22 +197,59 @@ def bench_model(repeats: int, episodes: int = 5, steps: int = 40, n_agents: int 
               f"{rates[name] / rates['nocomm']:>10.2f}x")
 
 
+# ----------------------------------------------------------------------------------- train
+def bench_train(episodes: int, repeats: int, scenario: str = "highway") -> None:
+    """Training throughput, learning included, with 1 and with 2 rollout workers.
+
+    Runs the real `train.py` (IntNet, Table V settings) in a subprocess for `episodes` episodes
+    into a temporary folder and reads its progress.csv with train.throughput (the first update,
+    which includes worker start-up, is left out).
+    """
+    import subprocess
+    import sys
+    import tempfile
+
+    import train
+
+    print(f"train.py --scenario {scenario} --episodes {episodes}: env steps/s (learning included) "
+          f"and learning's share of wall time; median of {repeats}")
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for workers in (1, 2):
+            rates, shares = [], []
+            for r in range(repeats):
+                name = f"w{workers}_r{r}"
+                subprocess.run(
+                    [sys.executable, "train.py", "--scenario", scenario, "--episodes", str(episodes),
+                     "--workers", str(workers), "--out", tmp, "--run-name", name, "--no-tensorboard"],
+                    check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                )
+                stats = train.throughput(f"{tmp}/{name}/progress.csv")
+                rates.append(stats["env_steps_per_s"])
+                shares.append(stats["learn_fraction"])
+            results[workers] = (statistics.median(rates), statistics.median(shares))
+            print(f"  {workers} worker(s): {results[workers][0]:7.1f} env steps/s, "
+                  f"learning {100 * results[workers][1]:4.1f}% of wall time")
+    print(f"  2 workers / 1 worker: {results[2][0] / results[1][0]:.2f}x")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("what", choices=["env", "lidar", "model", "train"], help="what to benchmark")
     parser.add_argument("--repeats", type=int, default=5, help="repeats; the median is printed")
     parser.add_argument("--steps", type=int, default=300, help="env steps (env) or states (lidar) per repeat")
+    parser.add_argument("--episodes", type=int, default=400, help="training episodes per repeat (train)")
     args = parser.parse_args()
-    if args.repeats < 1 or args.steps < 1:
-        parser.error("--repeats and --steps must be positive integers")
+    if args.repeats < 1 or args.steps < 1 or args.episodes < 1:
+        parser.error("--repeats, --steps and --episodes must be positive integers")
     if args.what == "env":
         bench_env(args.steps, args.repeats)
     elif args.what == "lidar":
         bench_lidar(args.steps, args.repeats)
     elif args.what == "model":
         bench_model(args.repeats)
-    else:
-        raise SystemExit(f"bench.py {args.what}: not written yet")
+    elif args.what == "train":
+        bench_train(args.episodes, args.repeats)
 
 
 if __name__ == "__main__":

@@ -7,6 +7,7 @@ import baselines
 import intnet
 from baselines import MAGIC, IC3Net, CommNet, NoComm
 from intnet import IntNet, IntNetConfig, actor_critic_loss, discounted_returns, obs_prediction_loss
+from conftest import full_range
 
 A = 5
 METHODS = {"intnet": IntNet, "magic": MAGIC, "ic3net": IC3Net, "commnet": CommNet, "nocomm": NoComm}
@@ -14,17 +15,6 @@ METHODS = {"intnet": IntNet, "magic": MAGIC, "ic3net": IC3Net, "commnet": CommNe
 SCENARIO_SHAPES = {"highway": (131, 4), "intersection": (135, 4), "merge": (130, 3)}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """These tensors are tiny: intra-op threads only add overhead (3x slower on a busy 2-core machine)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-def full_range(B, N):
-    return ~torch.eye(N, dtype=torch.bool).expand(B, N, N).clone()
 
 
 def run_steps(model, obs, comm_mask, active, draws=None, greedy=False, state=None):

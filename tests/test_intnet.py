@@ -18,22 +18,11 @@ from intnet import (
     masked_mean_messages,
     obs_prediction_loss,
 )
+from conftest import full_range
 
 O, A = 132, 5  # any observation size works; 5 meta-actions as the env
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """These tensors are tiny: intra-op threads only add overhead (3x slower on a busy 2-core machine)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
-def full_range(B, N):
-    """Every pair within comm range (diagonal False, as env.comm_mask)."""
-    return ~torch.eye(N, dtype=torch.bool).expand(B, N, N).clone()
 
 
 def run_steps(model, obs, comm_mask, active, draws=None, greedy=False):
