@@ -15,7 +15,8 @@ Choices (one line each; the README lists them):
     code divides by (alive agents - 1), which is the same without range limits or closed gates.
   - CommNet's message map C has no bias, so "no message" adds exactly 0 (IC3Net with all gates closed = No-Comm).
   - MAGIC follows its shipped setting closest to Table V (train_pp_hard.sh): one learned graph used by both
-    rounds, GAT encoder for the scheduler, normalised attention, message decoder; self loops always on.
+    rounds, GAT encoder for the scheduler, normalised attention, message decoder. Self loops are always on
+    (Eq. 5; pp_hard learns them instead), and its lrate 3e-4 / detach_gap 10 are not used (Table V, full BPTT).
   - Rewards follow the reference defaults: CommNet team (IC3Net code mean_ratio 1), IC3Net individual
     (--ic3net sets mean_ratio 0), MAGIC individual (its main.py default mean_ratio 0), No-Comm team (as IntNet,
     so that only communication differs).

@@ -47,8 +47,9 @@ Choices where the paper is ambiguous (each is also commented at the line that im
      Every link is multiplied by the comm-range mask and active_i * active_j.
  12. Self loops: the GAT always includes i (Eq. 5 sums over N(i) u {i}), so the scheduler never decides the
      diagonal and the reported adjacency has a zero diagonal (MAGIC's self_loop_type 1).
- 13. Eq. (5) with a learned graph: alpha_ij is proportional to adj_ij * exp(e_ij), identical to Eq. (5) for a
-     0/1 graph, and differentiable in adj so the straight-through gradient reaches the scheduler.
+ 13. Eq. (5) with a learned graph: alpha_ij is proportional to adj_ij * exp(min(e_ij - max_{k in N(i) u {i}} e_ik, 0)),
+     identical to Eq. (5) for a 0/1 graph, and differentiable in adj so the straight-through gradient reaches the
+     scheduler; the min(., 0) bounds that gradient for closed links that score above every open one.
  14. GAT details from MAGIC: LeakyReLU slope 0.2, no dropout, a bias after aggregation, ELU after round 1, no
      activation after round 2, messages to inactive agents zeroed.
  15. Heads (Fig. 2 "independent linear layers"): policy Linear(cat(h, comm)) -> A logits, value Linear -> 1.
@@ -73,7 +74,7 @@ __all__ = [
     "IntNetConfig", "StepOutput", "ObservationEncoder", "gat_attention", "GATLayer", "CommScheduler",
     "ObservationPredictor", "PolicyValueHeads", "IntNet", "comm_range_graph", "masked_mean_messages",
     "replayed", "sample_categorical", "straight_through_link", "discounted_returns", "actor_critic_loss",
-    "obs_prediction_loss", "detach_state",
+    "obs_prediction_loss",
 ]
 
 
@@ -216,11 +217,6 @@ def straight_through_link(logits: Tensor, noise: Tensor, temperature: float = 1.
     return hard + (soft - soft.detach())
 
 
-def detach_state(state: dict) -> dict:
-    """Cut back-propagation through time at this step (truncated BPTT, MAGIC's detach_gap)."""
-    return {k: v.detach() for k, v in state.items()}
-
-
 # ----------------------------------------------------------------------------------------------
 # f_enc: observation -> message (§III-B1), shared by all methods
 # ----------------------------------------------------------------------------------------------
@@ -275,11 +271,12 @@ def gat_attention(h: Tensor, W: Tensor, a: Tensor, adj: Tensor):
     eye = torch.eye(n, dtype=torch.bool, device=h.device)
     weight = torch.where(eye, 1.0, adj.to(e.dtype))           # N(i) u {i}: self always included (choice 12)
     # Softmax restricted to the neighbourhood, written as weight * exp so that a 0/1 graph gives Eq. (5)
-    # exactly and a straight-through graph still receives gradients (choice 13). The shift uses
-    # neighbours only (finite: i is always there); the clamp only touches non-neighbours (weight 0)
-    # and keeps their 0 * exp(.) finite.
+    # exactly and a straight-through graph still receives gradients (choice 13). The shift is the
+    # neighbours' maximum (finite: i is always there), so e - shift <= 0 on every neighbour and the
+    # clamp only touches non-neighbours (weight 0): their values stay 0, and the gradient a closed
+    # link sends to the scheduler stays bounded (|d alpha / d adj| <= 1) however high its score.
     shift = e.masked_fill(weight <= 0, float("-inf")).amax(dim=-1, keepdim=True).detach()
-    numer = weight * torch.exp((e - shift).clamp(max=20.0))
+    numer = weight * torch.exp((e - shift).clamp(max=0.0))
     alpha = numer / numer.sum(dim=-1, keepdim=True)
     return alpha @ Wh, alpha
 

@@ -738,7 +738,6 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
             progress["episodes"] += len(episodes)
             progress["env_steps"] += batch["env_steps"]
             progress["wall_s"] = start_wall + time.time() - start
-            in_update = False
             t2 = time.time()
 
             # 3. Log: CSV row, TensorBoard scalars, progress bar.
@@ -754,6 +753,7 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
                 for k in CSV_FIELDS[4:]:
                     if not (isinstance(row[k], float) and math.isnan(row[k])):
                         tb.add_scalar(f"train/{k}", row[k], progress["episodes"])
+            in_update = False  # only now is the update complete, logs included: a checkpoint may record it
             recent.extend(e["metrics"] for e in episodes)
             bar.update(min(progress["episodes"], args.episodes) - bar.n)
             bar.set_postfix({"ep/s": f"{len(episodes) / (t2 - t0):.1f}",

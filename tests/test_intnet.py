@@ -124,6 +124,20 @@ def test_gat_matches_independent_standard_gat(seed):
     assert torch.allclose(h_prime.double(), ref_out, atol=1e-5)
 
 
+def test_gat_gradient_to_a_closed_link_is_bounded():
+    """A closed link whose sender scores far above every open one gets a bounded straight-through gradient."""
+    torch.manual_seed(0)
+    h = torch.randn(3, 4)
+    W = torch.randn(4, 2)
+    a = torch.tensor([0.0, 0.0, 50.0, 50.0])                 # node scores dominated by the sender's W h_j
+    h[2] = 10.0 * torch.sign(W.sum(1))                       # node 2 scores highest by far
+    adj = torch.tensor([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]], requires_grad=True)
+    _, alpha = gat_attention(h, W, a, adj)
+    alpha[0, 2].backward()
+    assert alpha[0, 2].item() == 0.0                         # closed: exactly no weight (Eq. 5)
+    assert 0.0 < adj.grad[0, 2].item() <= 1.0                # but a finite, bounded push to open it
+
+
 def test_gat_leading_batch_axes_and_self_always_included():
     torch.manual_seed(3)
     B, N, F_in, F_out = 3, 4, 5, 2
