@@ -385,6 +385,13 @@ def pinned_draws(T, B, N, closed_sender):
 
 @pytest.mark.parametrize("case", ["out_of_range", "inactive", "not_scheduled"])
 def test_agent_outside_the_graph_has_no_effect(case):
+    """Perturbing an out-of-graph agent's observations changes nobody else's outputs, and its gradient is 0.
+
+    "not_scheduled" pins the schedulers' decisions with saturated Gumbel noise (the scheduler reads h_j to
+    decide, so the decision itself depends on j). With ordinary noise the straight-through estimator sends a
+    small nonzero gradient from an unscheduled in-range sender through the decision (README, Baselines); its
+    message still never arrives. Out-of-range and inactive agents have no influence with any noise.
+    """
     torch.manual_seed(0)
     B, T, N, j = 2, 3, 4, 2
     model = IntNet(O, A)
