@@ -586,8 +586,25 @@ class NonFiniteLoss(RuntimeError):
     pass
 
 
-def _raise_keyboard_interrupt(signum, frame):
-    raise KeyboardInterrupt
+class _StopRequest:
+    """Ctrl-C / SIGTERM handler that stops at a safe point.
+
+    An exception raised asynchronously inside multiprocessing's waiting code can deadlock the pool's
+    shutdown, so the first signal only sets `requested`; the loop raises KeyboardInterrupt itself while
+    it waits for the workers or right after an update. A second signal stops at once.
+    """
+
+    def __init__(self):
+        self.requested = False
+
+    def __call__(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def check(self):
+        if self.requested:
+            raise KeyboardInterrupt
 
 
 # ----------------------------------------------------------------------------------------------
@@ -648,7 +665,8 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
     os.makedirs(run_dir, exist_ok=True)
 
     torch.set_num_threads(args.learner_threads)
-    signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)  # `kill` / a scheduler's stop: same clean path as Ctrl-C
+    stop = _StopRequest()  # Ctrl-C and `kill` / a scheduler's stop: the same clean path
+    previous_handlers = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     # Seeding (learner side): python, numpy, torch. Rollout seeds derive from (seed, episode index).
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -711,7 +729,11 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
             t0 = time.time()
             weights = numpy_state_dict(model)
             tasks = [(weights, args.seed, progress["slot_episodes"][w] * workers + w, workers, shares[w]) for w in range(workers)]
-            per_slot = pool.map(collect_share, tasks, chunksize=1)
+            pending = pool.map_async(collect_share, tasks, chunksize=1)
+            while not pending.ready():
+                pending.wait(0.2)
+                stop.check()
+            per_slot = pending.get()
             episodes = [e for slot in per_slot for e in slot]
             t1 = time.time()
 
@@ -754,6 +776,7 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
                     if not (isinstance(row[k], float) and math.isnan(row[k])):
                         tb.add_scalar(f"train/{k}", row[k], progress["episodes"])
             in_update = False  # only now is the update complete, logs included: a checkpoint may record it
+            stop.check()
             recent.extend(e["metrics"] for e in episodes)
             bar.update(min(progress["episodes"], args.episodes) - bar.n)
             bar.set_postfix({"ep/s": f"{len(episodes) / (t2 - t0):.1f}",
@@ -783,6 +806,8 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
         bar.close()
         pool.terminate()
         pool.join()
+        for sig, handler in previous_handlers.items():
+            signal.signal(sig, handler)
         if tb is not None:
             tb.close()
     if status == 0:
