@@ -409,15 +409,15 @@ class MultiAgentLidarObservation(ObservationType):
     def __init__(self, env: "_MultiAgentDriving", frame: str = "ego") -> None:
         super().__init__(env)
         self.frame = frame
+        self.n_features = len(observation_layout(env.scenario))
 
     def space(self) -> gymnasium.spaces.Space:
-        n_features = len(observation_layout(self.env.scenario))
-        return gymnasium.spaces.Box(-2.0, 2.0, shape=(n_features,), dtype=np.float32)
+        return gymnasium.spaces.Box(-2.0, 2.0, shape=(self.n_features,), dtype=np.float32)
 
     def observe(self) -> np.ndarray:
         env = self.env
         n = len(env.controlled_vehicles)
-        obs = np.zeros((n, len(observation_layout(env.scenario))), dtype=np.float32)
+        obs = np.zeros((n, self.n_features), dtype=np.float32)
         active = np.flatnonzero(env.active)
         if len(active):
             lidar = self.lidar(active) / LIDAR_RANGE  # (K,C,2)
@@ -779,6 +779,7 @@ class CAVParallelEnv(ParallelEnv):
         self.core = CORE_ENVS[scenario](config=config, render_mode=render_mode)
         n = self.core.config["n_cavs"]
         self.possible_agents = [f"cav_{i}" for i in range(n)]
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}  # agent name -> CAV index
         self.agents = []
         self.comm_range = float(self.core.config["comm_range"])
         self._observation_space = self.core.observation_type.space()
@@ -798,7 +799,7 @@ class CAVParallelEnv(ParallelEnv):
         return self.core.active.copy()
 
     def _observations(self, obs: np.ndarray) -> dict:
-        return {a: obs[self.possible_agents.index(a)] for a in self.agents}
+        return {a: obs[self._index[a]] for a in self.agents}
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is None and self._next_seed is not None:
@@ -837,7 +838,7 @@ class CAVParallelEnv(ParallelEnv):
         self._returns += core.agent_rewards
         self._tally.team_return += team_reward
         self._tally.steps += 1
-        index = {a: i for i, a in enumerate(self.possible_agents)}
+        index = self._index
         observations = {a: obs[index[a]] for a in acting}
         rewards = {a: float(core.agent_rewards[index[a]]) for a in acting}
         terminations = {a: bool(terminated or core.arrived_now[index[a]]) for a in acting}

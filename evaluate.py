@@ -34,7 +34,6 @@ The std is the sample std (ddof=1) over seeds; a single seed shows no std.
 from __future__ import annotations
 
 import csv
-import dataclasses
 import fnmatch
 import json
 import math
@@ -83,18 +82,9 @@ class Args:
 
 
 def parse_args(argv=None) -> Args:
-    parser = train.OneLineErrorParser(description=__doc__.split("\n")[0],
-                                      epilog=f"Evaluation episode i uses env seed {train.EVAL_SEED_OFFSET} + i; "
-                                             "training env seeds are below 10**9.")
-    docs = train._field_docs(Args)
-    for f in dataclasses.fields(Args):
-        flag = "--" + f.name.replace("_", "-")
-        if f.type in (bool, "bool"):
-            parser.add_argument(flag, action="store_true", help=docs[f.name])
-            continue
-        kind = {"int": int, "str": str}[str(f.type).replace("Optional[", "").rstrip("]")]
-        shown = "" if f.default is None else f" (default: {f.default})"
-        parser.add_argument(flag, type=kind, default=f.default, help=docs[f.name] + shown)
+    parser = train.parser_from_dataclass(
+        Args, description=__doc__.split("\n")[0],
+        epilog=f"Evaluation episode i uses env seed {train.EVAL_SEED_OFFSET} + i; training env seeds are below 10**9.")
     args = Args(**vars(parser.parse_args(argv)))
     if args.episodes <= 0:
         parser.error(f"--episodes must be a positive integer, got {args.episodes}")

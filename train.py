@@ -147,15 +147,12 @@ class OneLineErrorParser(argparse.ArgumentParser):
         self.exit(EXIT_BAD_ARGS, f"{self.prog}: error: {message} (see --help)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = OneLineErrorParser(
-        description=__doc__.split("\n")[0],
-        epilog=f"Training episode k uses env/torch seeds drawn from SeedSequence([seed, k]) (env seeds "
-        f"< 10**9); evaluate.py uses env seeds >= {EVAL_SEED_OFFSET}, so the two never overlap.",
-    )
-    docs = _field_docs(Args)
-    choices = {"scenario": SCENARIO_NAMES, "method": tuple(METHODS), "horizon": tuple(HORIZONS), "optimizer": OPTIMIZERS}
-    for f in dataclasses.fields(Args):
+def parser_from_dataclass(cls, description: str, epilog: str, choices: Optional[dict] = None) -> argparse.ArgumentParser:
+    """One flag per field of a config dataclass, its docstring line as the help (train.py and evaluate.py)."""
+    parser = OneLineErrorParser(description=description, epilog=epilog)
+    docs = _field_docs(cls)
+    choices = choices or {}
+    for f in dataclasses.fields(cls):
         flag = "--" + f.name.replace("_", "-")
         if f.type in (bool, "bool"):
             if f.default:  # a switch that is on by default is turned off with --no-<name>
@@ -167,6 +164,16 @@ def build_parser() -> argparse.ArgumentParser:
         shown = "" if f.default is None else f" (default: {f.default})"
         parser.add_argument(flag, type=kind, default=f.default, choices=choices.get(f.name), help=docs[f.name] + shown)
     return parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    return parser_from_dataclass(
+        Args,
+        description=__doc__.split("\n")[0],
+        epilog=f"Training episode k uses env/torch seeds drawn from SeedSequence([seed, k]) (env seeds "
+        f"< 10**9); evaluate.py uses env seeds >= {EVAL_SEED_OFFSET}, so the two never overlap.",
+        choices={"scenario": SCENARIO_NAMES, "method": tuple(METHODS), "horizon": tuple(HORIZONS), "optimizer": OPTIMIZERS},
+    )
 
 
 def parse_args(argv=None) -> tuple[Args, set]:

@@ -16,3 +16,15 @@ def one_thread():
 def full_range(B, N):
     """Every pair within comm range (diagonal False, as env.comm_mask)."""
     return ~torch.eye(N, dtype=torch.bool).expand(B, N, N).clone()
+
+
+def run_steps(model, obs, comm_mask, active, draws=None, greedy=False, state=None):
+    """T steps; obs (B, T, N, O), comm_mask (B, T, N, N), active (B, T, N) -> list of StepOutput."""
+    B, T, N, _ = obs.shape
+    state = model.initial_state(B, N) if state is None else state
+    outs = []
+    for t in range(T):
+        out, state = model(obs[:, t], state, comm_mask[:, t], active[:, t],
+                           draws=None if draws is None else draws[t], greedy=greedy)
+        outs.append(out)
+    return outs

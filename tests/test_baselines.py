@@ -7,7 +7,7 @@ import baselines
 import intnet
 from baselines import MAGIC, IC3Net, CommNet, NoComm
 from intnet import IntNet, IntNetConfig, actor_critic_loss, discounted_returns, obs_prediction_loss
-from conftest import full_range
+from conftest import full_range, run_steps
 
 A = 5
 METHODS = {"intnet": IntNet, "magic": MAGIC, "ic3net": IC3Net, "commnet": CommNet, "nocomm": NoComm}
@@ -15,18 +15,6 @@ METHODS = {"intnet": IntNet, "magic": MAGIC, "ic3net": IC3Net, "commnet": CommNe
 SCENARIO_SHAPES = {"highway": (131, 4), "intersection": (135, 4), "merge": (130, 3)}
 
 
-
-
-def run_steps(model, obs, comm_mask, active, draws=None, greedy=False, state=None):
-    """T steps; obs (B, T, N, O), comm_mask (B, T, N, N), active (B, T, N) -> list of StepOutput."""
-    B, T, N, _ = obs.shape
-    state = model.initial_state(B, N) if state is None else state
-    outs = []
-    for t in range(T):
-        out, state = model(obs[:, t], state, comm_mask[:, t], active[:, t],
-                           draws=None if draws is None else draws[t], greedy=greedy)
-        outs.append(out)
-    return outs
 
 
 def episode_batch(B, T, N, O, seed=0):

@@ -18,23 +18,9 @@ from intnet import (
     masked_mean_messages,
     obs_prediction_loss,
 )
-from conftest import full_range
+from conftest import full_range, run_steps
 
 O, A = 132, 5  # any observation size works; 5 meta-actions as the env
-
-
-
-
-def run_steps(model, obs, comm_mask, active, draws=None, greedy=False):
-    """Run T steps; obs (B, T, N, O), comm_mask (B, T, N, N), active (B, T, N). Returns the outputs."""
-    B, T, N, _ = obs.shape
-    state = model.initial_state(B, N)
-    outs = []
-    for t in range(T):
-        out, state = model(obs[:, t], state, comm_mask[:, t], active[:, t],
-                           draws=None if draws is None else draws[t], greedy=greedy)
-        outs.append(out)
-    return outs
 
 
 # ----------------------------------------------------------------------------------------------
