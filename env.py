@@ -33,7 +33,7 @@ Observation of agent i (float32 vector, layout in `observation_layout(scenario)`
     [131]       remaining distance to the destination / initial distance (1 at start, 0 on arrival)
     then scenario features:
       highway:      [132] lane index / (lanes - 1)
-      intersection: [132:135] one-hot of the planned turn (right, straight, left)
+      intersection: [132:135] one-hot of the planned turn (left, straight, right; exit offset 1, 2, 3)
       merge:        [132] 1.0 while on the ramp (lanes j-k, k-b, b-c[2]), else 0.0
     Ray k points at angle heading + k * 2*pi/64 (ray 0 along the agent's heading, counter-
     clockwise) with lidar_frame="ego"; at angle k * 2*pi/64 (ray 0 east) with "world".
@@ -41,16 +41,37 @@ Observation of agent i (float32 vector, layout in `observation_layout(scenario)`
 Actions (all scenarios): 0 LANE_LEFT, 1 IDLE, 2 LANE_RIGHT, 3 FASTER, 4 SLOWER (highway-env's
 DiscreteMetaAction; target speeds = 3 evenly spaced speeds over the scenario's speed range).
 
-Reward of agent i at a step (Table IV weights w = [w_speed, w_col, w_arr, w_merge]):
-    r_i = w_speed * r_speed + w_col * r_col + w_arr * r_arr + w_merge * r_merge
-    r_speed = clip((v - v_min) / (v_max - v_min), 0, 1) over the scenario's speed range
-    r_col   = 1 on the step the agent crashes
-    r_arr   = 1 once, on the step it arrives
-    r_merge = highway-env merge env's cost: sum over vehicles on the merge lane ("b","c",2) of
-              (target_speed - speed) / target_speed (same for every agent)
-The team reward is the mean over all N CAVs of r_i (0 for inactive CAVs); it is in
-infos[agent]["team_reward"]. The paper's game is cooperative (Sec. III-D), so the trainer
-should use the team reward; IC3Net's reference uses individual rewards, which `rewards` gives.
+Scenario definition (`make_env(..., version=...)`, see VERSIONS). Table IV weights
+w = [w_speed, w_col, w_arr, w_merge]; lmap(x, [a, b], [0, 1]) = (x - a) / (b - a).
+
+version "v2" (default): highway-env 1.12.1's own reward function of the matching env, with Table
+IV's weights in place of highway-env's; highway-env terms without a Table IV weight are off.
+A CAV still driving earns
+    highway:      lmap(w_speed * clip(lmap(v cos(heading), [20, 30], [0, 1]), 0, 1) + w_col * crashed,
+                       [w_col, w_speed], [0, 1]) * on_road                          (HighwayEnv)
+    intersection: (w_col * crashed + w_speed * clip(lmap(v, [7, 9], [0, 1]), 0, 1)) * on_road
+                  (IntersectionEnv, not normalised: speed pays only from 7 m/s)
+    merge:        lmap(w_speed * lmap(v, [20, 30], [0, 1]) + w_col * crashed + w_merge * r_merge,
+                       [w_col + w_merge, max(w_speed, w_arr)], [0, 1])                 (MergeEnv)
+and an arrived CAV earns r_arrived = (normalised) max(w_arr, w_speed) on its arrival step and on
+every later step until the episode ends (IntersectionEnv replaces the reward by arrived_reward
+while has_arrived holds; max(., w_speed) makes it the top reward where w_arr is smaller, as on the
+highway, so arriving never costs reward). That is 1 in every scenario. A crash on the arrival
+step counts as a crash. When every CAV has arrived nothing can change any more: the episode ends
+early and the steps it skips (`infos[a]["tail_steps"]`, each worth `infos[a]["tail_reward"]` to
+every CAV) count in `episode_metrics` as if they had been played; train.py adds their
+discounted value to the returns.
+
+version "v1" (session 1, reproduces the runs committed before v2): r_i = w_speed * clip((v -
+v_min) / (v_max - v_min), 0, 1) + w_col * crashed + w_arr * arrived_now + w_merge * r_merge,
+over the scenario's speed range; an arrived CAV earns nothing after its arrival step.
+
+r_merge is highway-env MergeEnv's merging cost: the sum over vehicles on the merge lane
+("b","c",2) of (target_speed - speed) / target_speed (the same for every agent).
+The team reward is the mean over all N CAVs of r_i; it is in infos[agent]["team_reward"], and
+every CAV's reward (arrived ones included) in infos[agent]["cav_rewards"]. The paper's game is
+cooperative (Sec. III-D), so the trainer uses the team reward for IntNet; IC3Net's and MAGIC's
+references use individual rewards.
 """
 
 from __future__ import annotations
@@ -89,8 +110,10 @@ SCENARIOS: dict[str, dict] = {
         speed_range=(20.0, 30.0),  # Table IV "Speed Range" [m/s]
         simulation_frequency=8,  # Table IV [Hz]
         reward_weights=(0.4, -5.0, 0.0, 0.0),  # [r_speed, r_col, r_arr, r_merge]
+        reward_speed_range=(20.0, 30.0),  # v2 speed term: highway-env HighwayEnv's default
         comm_range=COMM_RANGE,
         cav_counts=range(1, 9),  # supported CAV counts (placement needs road room)
+        arrival_fraction=0.8,  # destination = 0.8 * (mid speed * max steps) = 800 m ahead (our choice)
     ),
     "intersection": dict(
         lanes=4,  # a 4-way intersection: 4 approach roads, one lane each way
@@ -100,6 +123,7 @@ SCENARIOS: dict[str, dict] = {
         speed_range=(0.0, 9.0),
         simulation_frequency=10,
         reward_weights=(1.0, -5.0, 1.0, 0.0),
+        reward_speed_range=(7.0, 9.0),  # v2: highway-env IntersectionEnv's default
         comm_range=COMM_RANGE,
         cav_counts=range(1, 13),  # Table II needs 2, 4, 6, 8, 10; up to 3 per approach road
     ),
@@ -111,19 +135,32 @@ SCENARIOS: dict[str, dict] = {
         speed_range=(20.0, 30.0),
         simulation_frequency=15,
         reward_weights=(0.4, -1.0, 1.0, -0.5),
+        reward_speed_range=(20.0, 30.0),  # v2: highway-env MergeEnv's default
         comm_range=COMM_RANGE,
         cav_counts=range(1, 5),  # 2 ramp slots + 2 main-road slots
     ),
 }
 
 # Choices the paper leaves open, written down once (also in the README):
-HIGHWAY_ARRIVAL_FRACTION = 0.8  # destination = 0.8 * (mid speed * max steps) ahead of the start
+# A documented variant of Table IV's highway (issue 8, item 6), reported as an extra column: on
+# the 800 m highway a CAV that just holds the minimum speed (20 m/s x 40 s) arrives, so "always
+# SLOWER" reaches 92% and the column cannot tell methods apart. At 1000 m (= mid speed x 40 s) a
+# CAV must average 25 m/s: it has to overtake the slower human drivers instead of queueing behind
+# them. Everything else is Table IV's highway.
+SCENARIOS["highway-far"] = dict(SCENARIOS["highway"], arrival_fraction=1.0, variant_of="highway")
 MERGE_ARRIVAL_X = 370.0  # [m] past the merge zone (ends at x = 310), highway-env's own end line
 INTERSECTION_EXIT_DISTANCE = 25.0  # [m] along the exit lane, as highway-env's has_arrived
 MIN_SPAWN_GAP = 15.0  # [m] minimum centre distance between spawned vehicles in one lane
 
 # make_env's override keys, with what each means.
+VERSIONS = {
+    "v2": "highway-env's reward per scenario, arrival that pays, a solvable intersection (default)",
+    "v1": "session 1's definition: raw weighted reward, arrived CAVs earn nothing, Table IV-only "
+    "intersection geometry (reproduces the runs committed before the v2 change)",
+}
+
 OVERRIDES = {
+    "version": f"scenario definition, one of {sorted(VERSIONS)}",
     "n_cavs": "number of CAVs (agents)",
     "n_hdvs": "number of human-driven vehicles",
     "max_steps": "episode step limit",
@@ -136,7 +173,8 @@ OVERRIDES = {
 EGO_FEATURES = ["speed", "cos_heading", "sin_heading", "remaining_distance"]
 SCENARIO_FEATURES = {
     "highway": ["lane"],
-    "intersection": ["turn_right", "turn_straight", "turn_left"],
+    "highway-far": ["lane"],
+    "intersection": ["turn_left", "turn_straight", "turn_right"],  # exit offset 1, 2, 3 (see TURNS)
     "merge": ["on_ramp"],
 }
 
@@ -485,10 +523,12 @@ class _MultiAgentDriving:
             max_steps=table["max_steps"],
             comm_range=table["comm_range"],
             reward_weights=tuple(table["reward_weights"]),
+            reward_speed_range=tuple(table["reward_speed_range"]),
             speed_range=tuple(table["speed_range"]),
             simulation_frequency=table["simulation_frequency"],
             policy_frequency=1,  # one decision per simulated second
             lidar_frame="ego",
+            version="v2",
             spawn_probability=0.0,  # intersection: no HDVs spawned after reset (exact count)
         )
         config["duration"] = config["max_steps"]
@@ -571,6 +611,36 @@ class _MultiAgentDriving:
         self.arrived |= self.arrived_now
 
     def _reward(self, action) -> float:
+        """Per-CAV rewards of this step into self.agent_rewards (N,); returns the team reward."""
+        if self.config["version"] == "v1":
+            self.agent_rewards = self._raw_weighted_rewards()
+        else:
+            # v2: highway-env's own reward of the matching env for every CAV still driving; an
+            # arrived CAV earns `arrived_reward()` on this step and every later one (IntersectionEnv
+            # replaces the reward by arrived_reward while has_arrived holds).
+            driving = np.array([self._step_reward(v) for v in self.controlled_vehicles])
+            self.agent_rewards = np.where(self.arrived, self.arrived_reward(), driving)
+        return float(self.agent_rewards.mean())  # team reward: mean over all N CAVs
+
+    def arrived_reward(self) -> float:
+        """v2: what an arrived CAV earns per step until the episode ends: highway-env's
+        arrived_reward = w_arr, raised to the best reward a driving CAV can get (w_speed at full
+        speed) where w_arr is smaller (the highway's w_arr = 0), so arriving never costs reward;
+        mapped to [0, 1] where the scenario's highway-env env normalises."""
+        w_speed, _, w_arr, _ = self.config["reward_weights"]
+        return float(self._normalise(max(w_arr, w_speed)))
+
+    def _normalise(self, raw: float) -> float:
+        """The scenario's highway-env normalisation of a raw weighted sum (identity if none)."""
+        return raw
+
+    def _step_reward(self, vehicle) -> float:
+        """v2 reward of one driving CAV: its scenario's highway-env reward function."""
+        raise NotImplementedError
+
+    def _raw_weighted_rewards(self) -> np.ndarray:
+        """v1: w_speed * r_speed + w_col * crashed + w_arr * arrived_now + w_merge * r_merge with
+        r_speed over the scenario's speed range; 0 for arrived CAVs after their arrival step."""
         w_speed, w_col, w_arr, w_merge = self.config["reward_weights"]
         lo, hi = self.config["speed_range"]
         speed = np.array([v.speed for v in self.controlled_vehicles])
@@ -578,8 +648,7 @@ class _MultiAgentDriving:
         r_merge = self._merge_cost() if w_merge else 0.0
         acting = self.active  # CAVs that acted this step (arrivals are still counted)
         rewards = w_speed * r_speed + w_col * self.crashed_now + w_arr * self.arrived_now
-        self.agent_rewards = np.where(acting, rewards + w_merge * r_merge, 0.0)
-        return float(self.agent_rewards.mean())  # team reward
+        return np.where(acting, rewards + w_merge * r_merge, 0.0)
 
     def _merge_cost(self) -> float:
         """highway-env MergeEnv's `merging_speed_reward`: slow vehicles on the merge lane."""
@@ -631,7 +700,7 @@ class HighwayScenario(_MultiAgentDriving, HighwayEnv):
     @classmethod
     def default_config(cls) -> dict:
         config = super().default_config()
-        config.update(lanes_count=SCENARIOS["highway"]["lanes"])
+        config.update(lanes_count=SCENARIOS[cls.scenario]["lanes"])
         return config
 
     def _place_vehicles(self) -> None:
@@ -643,7 +712,7 @@ class HighwayScenario(_MultiAgentDriving, HighwayEnv):
         kinds = ["cav"] * self.config["n_cavs"] + ["hdv"] * self.config["n_hdvs"]
         kinds = [kinds[j] for j in self.np_random.permutation(len(kinds))]
         self.destination_x = []
-        arrive = HIGHWAY_ARRIVAL_FRACTION * (lo + hi) / 2 * self.config["max_steps"]
+        arrive = SCENARIOS[self.scenario]["arrival_fraction"] * (lo + hi) / 2 * self.config["max_steps"]
         for kind in kinds:
             lane, x = self._free_slot(lanes, 50.0, 50.0 + span)
             speed = self.np_random.uniform(lo, hi)
@@ -652,6 +721,21 @@ class HighwayScenario(_MultiAgentDriving, HighwayEnv):
                 self.destination_x.append(vehicle.position[0] + arrive)
             else:
                 self._hdv(lane, x, speed).target_speed = self.np_random.uniform(lo, hi)
+
+    def _step_reward(self, vehicle) -> float:
+        """highway-env HighwayEnv._reward with Table IV's weights (right_lane_reward off, as Table
+        IV gives it no weight): w_speed * clip(lmap(forward speed v cos(heading), [20, 30], [0, 1]))
+        + w_col * crashed, normalised (normalize_reward, on by default), times on_road."""
+        w_speed, w_col, _, _ = self.config["reward_weights"]
+        forward_speed = vehicle.speed * np.cos(vehicle.heading)
+        scaled = np.clip(utils.lmap(forward_speed, self.config["reward_speed_range"], [0, 1]), 0, 1)
+        raw = w_speed * scaled + w_col * float(vehicle.crashed)
+        return self._normalise(raw) * float(vehicle.on_road)
+
+    def _normalise(self, raw: float) -> float:
+        """HighwayEnv: lmap from [collision_reward, high_speed_reward + right_lane_reward] to [0, 1]."""
+        w_speed, w_col, _, _ = self.config["reward_weights"]
+        return utils.lmap(raw, [w_col, w_speed], [0, 1])
 
     def _remaining(self, i: int) -> float:
         return max(self.destination_x[i] - self.controlled_vehicles[i].position[0], 0.0)
@@ -664,22 +748,82 @@ class HighwayScenario(_MultiAgentDriving, HighwayEnv):
         return [lane / max(self.config["lanes_count"] - 1, 1)]
 
 
+class HighwayFarScenario(HighwayScenario):
+    """The highway variant: destination 1000 m ahead instead of 800 m (see SCENARIOS)."""
+
+    scenario = "highway-far"
+
+
 class IntersectionScenario(_MultiAgentDriving, IntersectionEnv):
-    """4-way intersection: CAVs on the four approach roads with random exits (Table IV)."""
+    """4-way intersection: CAVs on the four approach roads with random exits (Table IV).
+
+    Table IV fixes 15 steps of 1 s and speeds in [0, 9] m/s but not where the CAVs start or
+    where they count as arrived; `config["version"]` picks the geometry:
+
+    - "v1": every CAV 60 m along its 100 m approach lane (+-2 m), 15 m further back per extra
+      wave of four, arrived 25 m along the exit lane (highway-env's `has_arrived`). The four
+      CAVs are ~40 m before the box at nearly the same moment: a privileged reservation
+      planner reached 37-51% arrival in 15 steps (issue 8), below the paper's learned rows.
+    - "v2" (default): the CAVs come to the box one after another. Their order is a random
+      permutation; the first starts V2_START m along its 100 m approach lane (which ends at the
+      box), each next one V2_SPACING m further back, and CAVs on the
+      same approach road at least V2_SAME_ROAD_GAP m apart. A CAV has arrived once it is
+      V2_EXIT_DISTANCE m along its planned exit lane (its rear has then left the box).
+      V2_SPACING sets how hard the task is: 0 m = all at once (always-FASTER crashes almost
+      always), 12 m = 1.3 s apart at 9 m/s (always-FASTER gets through most of the time).
+      At 5 m, 4 CAVs, 100 test seeds: the reservation planner (rules.IntersectionRule) 99%
+      arrival / 0% collision, always-FASTER 22%, always-IDLE 31%, uniform random 22%.
+    """
 
     scenario = "intersection"
-    TURNS = {1: "right", 2: "straight", 3: "left"}  # exit = (entry + offset) % 4 in highway-env
+    # exit = (entry + offset) % 4; roads 0 south, 1 west, 2 north, 3 east (highway-env), so coming
+    # from the south, exit 1 (west) is a left turn. (Named right/left before v2; values unchanged.)
+    TURNS = {1: "left", 2: "straight", 3: "right"}
+
+    # v2 geometry (issue 8). The approach lane o{k} -> ir{k} is 100 m long and ends at the box.
+    V2_START = 95.0  # [m] along the approach lane: the first CAV is 5 m before the box
+    V2_SPACING = 5.0  # [m] between consecutive CAVs in the random order (0.56 s at 9 m/s)
+    V2_SAME_ROAD_GAP = 12.0  # [m] at least, between centres of CAVs on one approach road
+    V2_EXIT_DISTANCE = 5.0  # [m] along the planned exit lane: arrived (clear of the box)
 
     def _create_road(self) -> None:
         self._make_road()
 
+    @property
+    def exit_distance(self) -> float:
+        """[m] along the planned exit lane at which a CAV has arrived (depends on the version)."""
+        return INTERSECTION_EXIT_DISTANCE if self.config["version"] == "v1" else self.V2_EXIT_DISTANCE
+
+    def _v2_starts(self, n: int) -> np.ndarray:
+        """v2: (n,) start positions along the approach lanes, CAV k on road k % 4.
+
+        A random permutation gives each CAV its rank in the order of arrival at the box; rank r
+        starts V2_START - r * V2_SPACING m along its lane. Going from the front to the back, a
+        CAV that would be closer than V2_SAME_ROAD_GAP to the CAV ahead on its own road is
+        pushed back to exactly that gap (only for n > 4, as with n <= 4 each road has one CAV).
+        """
+        rank = self.np_random.permutation(n)
+        start = self.V2_START - self.V2_SPACING * rank.astype(float)
+        last_on_road: dict[int, float] = {}
+        for k in np.argsort(rank):  # front to back
+            road = k % 4
+            if road in last_on_road:
+                start[k] = min(start[k], last_on_road[road] - self.V2_SAME_ROAD_GAP)
+            last_on_road[road] = start[k]
+        return start
+
     def _place_vehicles(self) -> None:
         lo, hi = self.config["speed_range"]
         self.entry, self.exit = [], []
+        v1 = self.config["version"] == "v1"
+        starts = None if v1 else self._v2_starts(self.config["n_cavs"])
         for k in range(self.config["n_cavs"]):
-            entry = k % 4  # one CAV per approach road, then the next slot 15 m further back
+            entry = k % 4  # one CAV per approach road, then the next slot further back
             offset = self.np_random.integers(1, 4)  # right, straight or left: never the entry
-            longitudinal = 60.0 - 15.0 * (k // 4) + self.np_random.uniform(-2.0, 2.0)
+            if v1:  # 60 m along the approach, 15 m further back per wave, +-2 m
+                longitudinal = 60.0 - 15.0 * (k // 4) + self.np_random.uniform(-2.0, 2.0)
+            else:
+                longitudinal = float(starts[k])
             speed = self.np_random.uniform((lo + hi) / 2, hi)
             vehicle = self._cav((f"o{entry}", f"ir{entry}", 0), longitudinal, speed)
             vehicle.plan_route_to(f"o{(entry + offset) % 4}")
@@ -702,19 +846,27 @@ class IntersectionScenario(_MultiAgentDriving, IntersectionEnv):
 
     def _arrived(self, i: int) -> bool:
         progress = self._exit_progress(i)
-        return progress is not None and progress >= INTERSECTION_EXIT_DISTANCE
+        return progress is not None and progress >= self.exit_distance
 
     def _remaining(self, i: int) -> float:
         """Straight-line distance to the arrival point on the planned exit lane."""
         lane = self.road.network.get_lane((f"il{self.exit[i]}", f"o{self.exit[i]}", 0))
-        target = lane.position(INTERSECTION_EXIT_DISTANCE, 0.0)
+        target = lane.position(self.exit_distance, 0.0)
         distance = float(np.linalg.norm(self.controlled_vehicles[i].position - target))
         progress = self._exit_progress(i)
-        return 0.0 if progress is not None and progress >= INTERSECTION_EXIT_DISTANCE else distance
+        return 0.0 if progress is not None and progress >= self.exit_distance else distance
 
     def _scenario_features(self, i: int) -> list:
         turn = (self.exit[i] - self.entry[i]) % 4
         return [float(turn == 1), float(turn == 2), float(turn == 3)]
+
+    def _step_reward(self, vehicle) -> float:
+        """highway-env IntersectionEnv._agent_reward (normalize_reward off, its default):
+        w_col * crashed + w_speed * clip(lmap(speed, [7, 9], [0, 1])), times on_road; speed pays
+        only above 7 m/s. (Arrival replaces it by arrived_reward = w_arr: `arrived_reward`.)"""
+        w_speed, w_col, _, _ = self.config["reward_weights"]
+        scaled = np.clip(utils.lmap(vehicle.speed, self.config["reward_speed_range"], [0, 1]), 0, 1)
+        return (w_col * float(vehicle.crashed) + w_speed * scaled) * float(vehicle.on_road)
 
 
 class MergeScenario(_MultiAgentDriving, MergeEnv):
@@ -746,12 +898,28 @@ class MergeScenario(_MultiAgentDriving, MergeEnv):
     def _remaining(self, i: int) -> float:
         return max(MERGE_ARRIVAL_X - self.controlled_vehicles[i].position[0], 0.0)
 
+    def _step_reward(self, vehicle) -> float:
+        """highway-env MergeEnv._reward with Table IV's weights (right_lane and lane_change terms
+        off: no Table IV weight): w_speed * lmap(speed, [20, 30], [0, 1]) (unclipped, as MergeEnv)
+        + w_col * crashed + w_merge * merging cost (slow vehicles on the merge lane), normalised."""
+        w_speed, w_col, _, w_merge = self.config["reward_weights"]
+        scaled = utils.lmap(vehicle.speed, self.config["reward_speed_range"], [0, 1])
+        raw = w_speed * scaled + w_col * float(vehicle.crashed) + w_merge * self._merge_cost()
+        return self._normalise(raw)
+
+    def _normalise(self, raw: float) -> float:
+        """MergeEnv: lmap from [collision + merging_speed, high_speed + right_lane] to [0, 1]; the
+        upper end is raised to w_arr (the arrival term MergeEnv lacks), as IntersectionEnv
+        normalises over [collision, arrived], so an arrived CAV earns exactly 1."""
+        w_speed, w_col, w_arr, w_merge = self.config["reward_weights"]
+        return utils.lmap(raw, [w_col + w_merge, max(w_speed, w_arr)], [0, 1])
+
     def _scenario_features(self, i: int) -> list:
         lane_index = self.controlled_vehicles[i].lane_index
         return [float(lane_index[:2] in (("j", "k"), ("k", "b")) or lane_index == ("b", "c", 2))]
 
 
-CORE_ENVS = {"highway": HighwayScenario, "intersection": IntersectionScenario, "merge": MergeScenario}
+CORE_ENVS = {"highway": HighwayScenario, "highway-far": HighwayFarScenario, "intersection": IntersectionScenario, "merge": MergeScenario}
 
 
 # --------------------------------------------------------------------------------------------
@@ -843,21 +1011,28 @@ class CAVParallelEnv(ParallelEnv):
         rewards = {a: float(core.agent_rewards[index[a]]) for a in acting}
         terminations = {a: bool(terminated or core.arrived_now[index[a]]) for a in acting}
         truncations = {a: bool(truncated and not terminations[a]) for a in acting}
+        # The steps an all-arrived episode skips (v2): every CAV would earn arrived_reward on each.
+        all_arrived = bool(core.arrived.all())
+        tail_steps = core.config["max_steps"] - core.step_count if all_arrived and core.config["version"] != "v1" else 0
         infos = {
             a: {"team_reward": float(team_reward), "arrived": bool(core.arrived[index[a]]),
-                "crashed": bool(core.controlled_vehicles[index[a]].crashed)}
+                "crashed": bool(core.controlled_vehicles[index[a]].crashed),
+                "cav_rewards": core.agent_rewards.astype(np.float32), "tail_steps": int(tail_steps),
+                "tail_reward": core.arrived_reward() if tail_steps else 0.0}
             for a in acting
         }
         core.active &= ~core.arrived_now
         self.agents = [a for a in acting if not (terminations[a] or truncations[a])]
         self.comm_mask = core.comm_mask(self.comm_range)
         if not self.agents:
+            tail = tail_steps * core.arrived_reward() if tail_steps else 0.0
             self.episode_metrics = {
-                "arrived_all": bool(core.arrived.all()),
+                "arrived_all": all_arrived,
                 "collided": bool(any(v.crashed for v in core.controlled_vehicles)),
-                "team_return": float(self._tally.team_return),
-                "agent_returns": [float(r) for r in self._returns],
+                "team_return": float(self._tally.team_return + tail),
+                "agent_returns": [float(r + tail) for r in self._returns],
                 "steps": self._tally.steps,
+                "tail_steps": int(tail_steps),
             }
             for a in acting:
                 infos[a]["episode"] = dict(self.episode_metrics)
@@ -911,6 +1086,8 @@ def make_env(scenario: str, **overrides) -> CAVParallelEnv:
         raise ValueError(f"comm_range must be >= 0 metres, got {config['comm_range']!r}")
     if "reward_weights" in config and len(config["reward_weights"]) != 4:
         raise ValueError("reward_weights must have 4 entries [w_speed, w_col, w_arr, w_merge]")
+    if config.get("version", "v2") not in VERSIONS:
+        raise ValueError(f"version must be one of {sorted(VERSIONS)}, got {config['version']!r}")
     if config.get("lidar_frame", "ego") not in ("ego", "world"):
         raise ValueError(f"lidar_frame must be 'ego' or 'world', got {config['lidar_frame']!r}")
     render_mode = overrides.get("render_mode")

@@ -50,9 +50,11 @@ import train
 
 METHOD_ORDER = ["nocomm", "ic3net", "commnet", "magic", "intnet"]  # Table I's row order
 METHOD_LABEL = {"nocomm": "No Comm", "ic3net": "IC3Net", "commnet": "CommNet", "magic": "MAGIC", "intnet": "IntNet (Ours)"}
-SCENARIO_LABEL = {"highway": "Highway", "intersection": "Intersection", "merge": "Lane Merging"}
+SCENARIO_LABEL = {"highway": "Highway", "intersection": "Intersection", "merge": "Lane Merging",
+                  "highway-far": "Highway 1000 m (variant)"}
 TABLE2_CAVS = [2, 4, 6, 8, 10]
 FIG8_HORIZONS = [1, 2, 3, 4, 5, 6]
+EVAL_FORMAT = 2  # cached evaluations of an older format are recomputed
 
 
 @dataclass
@@ -79,6 +81,22 @@ class Args:
     """which evaluation episode (index i, env seed 10**9 + i) to render / use for Fig. 7"""
     curve_window: int = 200
     """learning curves: moving average over this many training episodes"""
+    env_version: str = "v2"
+    """scenario definition whose runs fill the tables (env.py VERSIONS); runs of other versions are
+    only listed in runs.csv"""
+    references: bool = True
+    """add the reference rows (each constant action, uniform random, the privileged rule policy of
+    policies.py) to Tables I and II, evaluated on the same test seeds (cached under --results);
+    --no-references skips them"""
+    method: Optional[str] = None
+    """evaluate one reference policy only (constant:<ACTION> | random | rule) on --scenario and
+    print its metrics, instead of the runs"""
+    scenario: str = "highway"
+    """scenario for --method"""
+    n_agents: Optional[int] = None
+    """CAV count for --method (default: the scenario's)"""
+    gamma: float = 0.9
+    """discount of the discounted team return reported beside the team return (Table V)"""
 
 
 def parse_args(argv=None) -> Args:
@@ -86,11 +104,19 @@ def parse_args(argv=None) -> Args:
         Args, description=__doc__.split("\n")[0],
         epilog=f"Evaluation episode i uses env seed {train.EVAL_SEED_OFFSET} + i; training env seeds are below 10**9.")
     args = Args(**vars(parser.parse_args(argv)))
+    import policies
+
+    if args.method is not None and args.method not in policies.policy_names():
+        parser.error(f"--method {args.method!r} is not a reference policy; valid: {', '.join(policies.policy_names())}")
+    if args.env_version not in train.ENV_VERSIONS:
+        parser.error(f"--env-version must be one of {', '.join(train.ENV_VERSIONS)}, got {args.env_version!r}")
+    if args.scenario not in train.SCENARIO_NAMES:
+        parser.error(f"--scenario must be one of {', '.join(train.SCENARIO_NAMES)}, got {args.scenario!r}")
     if args.episodes <= 0:
         parser.error(f"--episodes must be a positive integer, got {args.episodes}")
     if args.workers < 0 or args.render_episode < 0 or args.curve_window <= 0:
         parser.error("--workers and --render-episode must be >= 0 and --curve-window positive")
-    for path in args.runs.split(","):
+    for path in args.runs.split(",") if args.method is None else []:
         if not os.path.isdir(path):
             parser.error(f"--runs {path}: no such folder")
     return args
@@ -120,7 +146,7 @@ def run_key(run: dict) -> dict:
     """The settings that place a run in a table cell."""
     a, n = run["config"]["args"], run["config"]["n_agents"]
     return {"scenario": a["scenario"], "method": a["method"], "seed": a["seed"], "n_agents": n,
-            "horizon": a["horizon"], "scheduler": not a["no_scheduler"]}
+            "horizon": a["horizon"], "scheduler": not a["no_scheduler"], "env_version": a.get("env_version", "v1")}
 
 
 def default_n(scenario: str) -> int:
@@ -136,7 +162,7 @@ def load_run(run: dict):
     """(method, env spec, model config dict, numpy state dict, trained episodes) of a checkpoint."""
     ckpt = train.load_checkpoint(run["checkpoint"])
     state = {k: v.numpy() for k, v in ckpt["model"].items()}
-    spec = train.env_kwargs(train.Args(**ckpt["config"]))
+    spec = train.env_kwargs(train.saved_args(ckpt["config"]))
     return ckpt["method"], spec, ckpt["model_config"], state, ckpt["episodes"]
 
 
@@ -148,7 +174,7 @@ def evaluate_run(run: dict, args: Args) -> dict:
     if not args.force and os.path.exists(cache):
         with open(cache) as fh:
             cached = json.load(fh)
-        if cached.get("checkpoint_mtime") == mtime:
+        if cached.get("checkpoint_mtime") == mtime and cached.get("format") == EVAL_FORMAT:
             return cached
     method, spec, cfg, state, trained = load_run(run)
     tasks = [(i, args.greedy) for i in range(args.episodes)]
@@ -161,27 +187,168 @@ def evaluate_run(run: dict, args: Args) -> dict:
         with multiprocessing.get_context("spawn").Pool(workers, initializer=train.init_worker,
                                                        initargs=(method, spec, cfg, state)) as pool:
             episodes = pool.map(train.eval_episode, tasks, chunksize=1)
+    reward_type = run["config"].get("reward_type", "team")
+    result = {"run": run["name"], **run_key(run), "trained_episodes": trained,
+              **summarise(episodes, args, reward_type=reward_type, gamma=run["config"]["args"]["gamma"],
+                          credit="own" if run_key(run)["env_version"] == "v1" else "episode"),
+              "checkpoint_mtime": mtime, "format": EVAL_FORMAT}
+    with open(cache + ".tmp", "w") as fh:
+        json.dump(result, fh)
+    os.replace(cache + ".tmp", cache)
+    return result
+
+
+def summarise(episodes: list[dict], args: Args, reward_type: Optional[str] = None, gamma: float = 0.9,
+              credit: str = "episode") -> dict:
+    """Metrics of a set of test episodes (learned or reference), shared by every row of every table.
+
+    Besides the paper's metrics: the discounted team return (what the team-reward learners
+    maximise, train.discounted_team_return), the action shares (a constant policy shows 1.0), and
+    for learned policies the mean policy entropy and the critic's explained variance on the test
+    episodes (values against the returns the trainer would credit, train.credited_returns).
+    """
+    mode = "greedy" if args.greedy else "sampled"
     per_episode = []
     for e in episodes:
         m = e["metrics"]
         density = m["links_used"] / m["links_possible"] if m["links_possible"] and m["comm_rounds"] else None
         per_episode.append({"arrived_all": m["arrived_all"], "collided": m["collided"], "team_return": m["team_return"],
-                            "steps": m["steps"], "graph_density": density, "links_outside_range": m["links_outside_range"]})
+                            "discounted_team_return": train.discounted_team_return(e, gamma), "steps": m["steps"],
+                            "graph_density": density, "links_outside_range": m["links_outside_range"]})
     densities = [p["graph_density"] for p in per_episode if p["graph_density"] is not None]
     result = {
-        "run": run["name"], **run_key(run), "trained_episodes": trained, "mode": mode, "episodes": args.episodes,
-        "eval_seeds": f"{train.EVAL_SEED_OFFSET}..{train.EVAL_SEED_OFFSET + args.episodes - 1}",
+        "mode": mode, "episodes": len(episodes),
+        "eval_seeds": f"{train.EVAL_SEED_OFFSET}..{train.EVAL_SEED_OFFSET + len(episodes) - 1}",
         "arrival_rate": 100.0 * np.mean([p["arrived_all"] for p in per_episode]),
         "collision_rate": 100.0 * np.mean([p["collided"] for p in per_episode]),
         "team_return": float(np.mean([p["team_return"] for p in per_episode])),
+        "discounted_team_return": float(np.mean([p["discounted_team_return"] for p in per_episode])),
         "graph_density": float(np.mean(densities)) if densities else None,
         "links_outside_range": int(sum(p["links_outside_range"] for p in per_episode)),
-        "checkpoint_mtime": mtime, "per_episode": per_episode,
+        **train.action_shares(episodes), "entropy": None, "explained_variance": None,
     }
-    with open(cache + ".tmp", "w") as fh:
-        json.dump(result, fh)
-    os.replace(cache + ".tmp", cache)
+    if reward_type is not None:  # a learned policy: its entropy and its critic on the test episodes
+        entropy = np.concatenate([e["entropy"][e["active"]] for e in episodes])
+        values, returns = [], []
+        for e in episodes:
+            rewards = e["team_reward"][:, None].repeat(e["active"].shape[1], 1) if reward_type == "team" else e["cav_rewards"]
+            running = np.ones(len(e["actions"]), dtype=bool)
+            r = train.credited_returns(torch.as_tensor(rewards)[None], torch.as_tensor(e["active"])[None],
+                                       torch.as_tensor(running)[None], torch.as_tensor(e["tail_steps"])[None],
+                                       torch.as_tensor(e["tail_reward"])[None], gamma, credit)[0]
+            values.append(e["value"][e["active"]])
+            returns.append(r.numpy()[e["active"]])
+        values, returns = np.concatenate(values), np.concatenate(returns)
+        result["entropy"] = float(entropy.mean())
+        result["explained_variance"] = float(1 - np.var(returns - values) / np.var(returns)) if np.var(returns) > 0 else None
+    result["per_episode"] = per_episode
     return result
+
+
+def play_reference_episode(env, policy, episode_index: int) -> dict:
+    """One test episode (env seed 10**9 + i, policy seed i) of a reference policy, recorded like
+    train.run_episode records a learned one (the fields summarise() reads)."""
+    env_seed, _ = train.eval_seeds(episode_index)
+    agents = list(env.possible_agents)
+    env.reset(seed=env_seed)
+    policy.reset(env, episode_index)
+    record = {k: [] for k in ("active", "actions", "team_reward", "tail_steps", "tail_reward")}
+    while env.agents:
+        active = np.array([a in env.agents for a in agents])
+        actions = policy.act(env)
+        _, _, _, _, infos = env.step(actions)
+        info = next(iter(infos.values()))
+        record["active"].append(active)
+        record["actions"].append(np.array([actions.get(a, 1) for a in agents], dtype=np.int64))
+        record["team_reward"].append(np.float32(info["team_reward"]))
+        record["tail_steps"].append(np.int64(info["tail_steps"]))
+        record["tail_reward"].append(np.float32(info["tail_reward"]))
+    episode = {k: np.stack(v) for k, v in record.items()}
+    episode["metrics"] = {**env.episode_metrics, "links_used": 0, "links_possible": 0, "links_outside_range": 0,
+                          "comm_rounds": 0}
+    return episode
+
+
+_reference_envs: dict = {}  # per worker process: (scenario, n_cavs, version) -> env
+
+
+def reference_episode(task: tuple) -> dict:
+    """Worker task (scenario, n_cavs, version, policy name, episode index) -> recorded episode."""
+    import policies
+
+    scenario, n, version, name, i = task
+    if (scenario, n, version) not in _reference_envs:
+        _reference_envs[(scenario, n, version)] = train.make_env(scenario, n_cavs=n, version=version)
+    return play_reference_episode(_reference_envs[(scenario, n, version)], policies.make_policy(name, scenario), i)
+
+
+def source_fingerprint() -> str:
+    """Hash of the files that define the scenarios and the reference policies (cache key)."""
+    import hashlib
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    digest = hashlib.sha256()
+    for name in ("env.py", "policies.py", "rules.py"):
+        with open(os.path.join(here, name), "rb") as fh:
+            digest.update(fh.read())
+    return digest.hexdigest()[:16]
+
+
+def evaluate_references(wanted: list[tuple[str, int, str]], args: Args) -> dict:
+    """Reference policies on the args.episodes test episodes of each (scenario, CAV count, policy)
+    in `wanted`, all in one worker pool; cached under <results>/reference/ and keyed by the sources
+    of env.py, policies.py and rules.py. -> {(scenario, n): {policy: result}}"""
+    fingerprint = source_fingerprint()
+    out, todo = {}, []
+    for scenario, n, name in wanted:
+        stem = f"{args.env_version}_{scenario}-n{n}__{name.replace(':', '-')}_{args.episodes}"
+        cache = os.path.join(args.results, "reference", stem + ".json")
+        if not args.force and os.path.exists(cache):
+            with open(cache) as fh:
+                cached = json.load(fh)
+            if cached.get("source") == fingerprint:
+                out.setdefault((scenario, n), {})[name] = cached
+                continue
+        todo.append((scenario, n, name, cache))
+    tasks = [(sc, n, args.env_version, name, i) for sc, n, name, _ in todo for i in range(args.episodes)]
+    if tasks:
+        workers = min(args.workers or train.available_cores(), len(tasks))
+        if workers == 1:
+            episodes = [reference_episode(t) for t in tasks]
+        else:
+            with multiprocessing.get_context("spawn").Pool(workers) as pool:
+                episodes = pool.map(reference_episode, tasks, chunksize=4)
+        for k, (scenario, n, name, cache) in enumerate(todo):
+            result = {"run": f"reference:{name}", "scenario": scenario, "method": name, "seed": None, "n_agents": n,
+                      "horizon": None, "scheduler": None, "env_version": args.env_version, "trained_episodes": 0,
+                      **summarise(episodes[k * args.episodes: (k + 1) * args.episodes], args, gamma=args.gamma),
+                      "source": fingerprint}
+            os.makedirs(os.path.dirname(cache), exist_ok=True)
+            with open(cache + ".tmp", "w") as fh:
+                json.dump(result, fh)
+            os.replace(cache + ".tmp", cache)
+            out.setdefault((scenario, n), {})[name] = result
+    return out
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a rate (in %) from `successes` of `n` episodes."""
+    if n == 0:
+        return float("nan"), float("nan")
+    p = successes / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return 100 * (centre - half), 100 * (centre + half)
+
+
+def beats_floor(runs: list[dict], floor: float, metric: str = "arrival_rate") -> Optional[bool]:
+    """Does a learned cell beat the best constant action beyond its 95% interval? The interval is
+    Wilson's over all its test episodes pooled across seeds; None without runs or floor."""
+    if not runs or floor is None or math.isnan(floor):
+        return None
+    flags = [p["arrived_all"] for r in runs for p in r["per_episode"]]
+    low, _ = wilson_interval(int(sum(flags)), len(flags))
+    return low > floor
 
 
 # ----------------------------------------------------------------------------------------------
@@ -238,29 +405,90 @@ def budget_note(runs: list[dict]) -> str:
     return "training budgets (episodes) of the runs used: " + (", ".join(map(str, budgets)) if budgets else "none")
 
 
-def make_tables(results: list[dict], args: Args) -> str:
+REFERENCE_LABEL = {"rule": "*rule (privileged)*", "random": "*random*", **{
+    f"constant:{a}": f"*always {a}*" for a in ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")}}
+REFERENCE_NOTE = ("rows/columns in italics are reference policies of policies.py on the same test seeds (no "
+                  "training): the privileged rule policy reads the simulator's state (a ceiling), random and the "
+                  "constant actions read nothing (floors)")
+
+
+def reference_names(references: dict) -> list[str]:
+    """Reference policies present, in table order: rule, random, then the constant actions."""
+    present = {name for refs in references.values() for name in refs}
+    return [n for n in REFERENCE_LABEL if n in present]
+
+
+def best_constant(refs: dict) -> Optional[tuple[str, float]]:
+    """(name, arrival %) of the constant action with the highest test arrival rate."""
+    constants = [(name, r["arrival_rate"]) for name, r in refs.items() if name.startswith("constant:")]
+    return max(constants, key=lambda x: x[1]) if constants else None
+
+
+def reference_table(references: dict, args: Args) -> str:
+    """Floors and ceilings per scenario: arrival, collision, team return and the discounted team
+    return (gamma of Table V) of every reference policy, so the reward can be checked to ask for
+    what the tables measure (the rule's discounted return should top every constant's)."""
+    rows, csv_rows = [], []
+    for (sc, n), refs in sorted(references.items()):
+        for name in reference_names({0: refs}):
+            r = refs[name]
+            rows.append([SCENARIO_LABEL[sc], str(n), REFERENCE_LABEL[name], f"{r['arrival_rate']:.0f}",
+                         f"{r['collision_rate']:.0f}", f"{r['team_return']:.2f}", f"{r['discounted_team_return']:.2f}"])
+            csv_rows.append({"scenario": sc, "n_cavs": n, "policy": name, **{k: r[k] for k in (
+                "arrival_rate", "collision_rate", "team_return", "discounted_team_return", *train.ACTION_SHARE_FIELDS)}})
+    return write_table(os.path.join(args.results, "reference_policies"),
+                       f"Reference policies (floors and ceilings), scenarios {args.env_version}",
+                       ["Scenario", "CAVs", "Policy", "Arrival %", "Collision %", "Team return",
+                        f"Discounted team return (gamma {args.gamma})"], rows, csv_rows,
+                       [f"{args.episodes} test episodes, env seeds {train.EVAL_SEED_OFFSET}+i, policy seed i",
+                        "team return: sum of the team reward over the episode, skipped all-arrived steps included; "
+                        "discounted: R^0 as train.credited_returns computes it"])
+
+
+def make_tables(results: list[dict], args: Args, references: Optional[dict] = None) -> str:
+    references = references or {}
+    all_results = results
+    results = [r for r in results if r.get("env_version", "v1") == args.env_version]
     mode = "greedy (argmax)" if args.greedy else "sampled from the policy"
     common = f"{args.episodes} test episodes per run, env seeds {train.EVAL_SEED_OFFSET}+i; actions {mode}; mean ± std (sample std) over seeds, n = seeds"
     out = []
 
-    # Table I: arrival % per method and scenario (main settings).
-    rows, csv_rows, missing, used = [], [], [], []
+    # Table I: arrival % per method and scenario (main settings), then the reference rows.
+    rows, csv_rows, missing, used, flagged = [], [], [], [], []
     for method in METHOD_ORDER:
         row = [METHOD_LABEL[method]]
         for sc in SCENARIO_LABEL:
             runs = select(main_config(results, sc), method=method)
             used += runs
-            row.append(cell([r["arrival_rate"] for r in runs]))
-            csv_rows.append(stat_row({"method": method, "scenario": sc}, runs, "arrival_rate"))
+            floor = best_constant(references.get((sc, default_n(sc)), {}))
+            beats = beats_floor(runs, floor[1] if floor else None)
+            row.append(cell([r["arrival_rate"] for r in runs]) + (" †" if beats is False else ""))
+            csv_rows.append({**stat_row({"method": method, "scenario": sc}, runs, "arrival_rate"), "beats_best_constant": beats})
             if not runs:
                 missing.append(f"{method}/{sc}")
+            if beats is False:
+                flagged.append(f"{method}/{sc}")
         rows.append(row)
-    out.append(write_table(os.path.join(args.results, "table1_arrival"), "Table I: test arrival rate (%)",
+    for name in reference_names(references):
+        row = [REFERENCE_LABEL.get(name, name)]
+        for sc in SCENARIO_LABEL:
+            ref = references.get((sc, default_n(sc)), {}).get(name)
+            row.append("-" if ref is None else f"{ref['arrival_rate']:.1f}")
+            if ref is not None:
+                csv_rows.append({**stat_row({"method": name, "scenario": sc}, [ref], "arrival_rate"), "beats_best_constant": None})
+        rows.append(row)
+    floors = ", ".join(f"{SCENARIO_LABEL[sc]}: {f[0]} {f[1]:.1f}%" for sc in SCENARIO_LABEL
+                       if (f := best_constant(references.get((sc, default_n(sc)), {}))))
+    out.append(write_table(os.path.join(args.results, "table1_arrival"), f"Table I: test arrival rate (%), scenarios {args.env_version}",
                            ["Method"] + list(SCENARIO_LABEL.values()), rows, csv_rows,
-                           [common, budget_note(used), "missing runs: " + (", ".join(missing) or "none")]))
+                           [common, budget_note(used), "missing runs: " + (", ".join(missing) or "none"),
+                            REFERENCE_NOTE, "best constant action per scenario: " + (floors or "not evaluated"),
+                            "† = does not beat the best constant action beyond its 95% interval (Wilson, test episodes "
+                            "pooled over seeds): " + (", ".join(flagged) or "none")]))
 
     # Table II: collision % of IntNet and IC3Net vs CAV count (intersection, H = 2, scheduler on).
     rows, csv_rows, missing, used = [], [], [], []
+    ref_names = reference_names({k: v for k, v in references.items() if k[0] == "intersection"})
     for n in TABLE2_CAVS:
         row = [str(n)]
         for method in ("intnet", "ic3net"):
@@ -270,11 +498,18 @@ def make_tables(results: list[dict], args: Args) -> str:
             csv_rows.append(stat_row({"n_cavs": n, "method": method}, runs, "collision_rate"))
             if not runs:
                 missing.append(f"{method}/n={n}")
+        for name in ref_names:
+            ref = references.get(("intersection", n), {}).get(name)
+            row.append("-" if ref is None else f"{ref['collision_rate']:.0f} ({ref['arrival_rate']:.0f})")
+            if ref is not None:
+                csv_rows.append(stat_row({"n_cavs": n, "method": name}, [ref], "collision_rate"))
+                csv_rows.append(stat_row({"n_cavs": n, "method": name}, [ref], "arrival_rate"))
         rows.append(row)
     out.append(write_table(os.path.join(args.results, "table2_scalability"),
-                           "Table II: test collision rate (%) vs agent count (intersection)",
-                           ["Agent Count", "IntNet", "IC3Net"], rows, csv_rows,
-                           [common, budget_note(used), "missing runs: " + (", ".join(missing) or "none")]))
+                           f"Table II: test collision rate (%) vs agent count (intersection, {args.env_version})",
+                           ["Agent Count", "IntNet", "IC3Net"] + [REFERENCE_LABEL.get(n, n) for n in ref_names], rows, csv_rows,
+                           [common, budget_note(used), "missing runs: " + (", ".join(missing) or "none"),
+                            REFERENCE_NOTE + "; their cells read collision % (arrival %)"]))
 
     # Table III: IntNet in the intersection with and without the scheduler.
     rows, csv_rows, missing, used = [], [], [], []
@@ -309,11 +544,12 @@ def make_tables(results: list[dict], args: Args) -> str:
 
     # Every run, for reference.
     with open(os.path.join(args.results, "runs.csv"), "w", newline="") as fh:
-        fields = ["run", "scenario", "method", "seed", "n_agents", "horizon", "scheduler", "trained_episodes", "mode",
-                  "episodes", "eval_seeds", "arrival_rate", "collision_rate", "team_return", "graph_density", "links_outside_range"]
+        fields = ["run", "env_version", "scenario", "method", "seed", "n_agents", "horizon", "scheduler", "trained_episodes",
+                  "mode", "episodes", "eval_seeds", "arrival_rate", "collision_rate", "team_return", "discounted_team_return",
+                  "graph_density", "links_outside_range", "entropy", "explained_variance", *train.ACTION_SHARE_FIELDS]
         writer = csv.DictWriter(fh, fields)
         writer.writeheader()
-        writer.writerows({k: r[k] for k in fields} for r in results)
+        writer.writerows({k: r.get(k) for k in fields} for r in all_results)
     return "\n".join(out)
 
 
@@ -353,7 +589,7 @@ def plot_learning_curves(runs: list[dict], args: Args) -> list[str]:
     written = []
     for metric, fig_name, ylabel in (("team_return", "fig4_team_reward", "team reward (episode return)"),
                                      ("arrival_rate", "fig5_success", "success (arrival) rate (%)")):
-        fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+        fig, axes = plt.subplots(1, len(SCENARIO_LABEL), figsize=(5 * len(SCENARIO_LABEL), 4))
         for ax, sc in zip(axes, SCENARIO_LABEL):
             for method in METHOD_ORDER:
                 group = [r for r in runs if run_key(r)["scenario"] == sc and run_key(r)["method"] == method
@@ -538,10 +774,18 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     torch.set_num_threads(1)  # B = 1 rollouts: extra threads only add overhead
     os.makedirs(args.results, exist_ok=True)
+    if args.method is not None:  # one reference policy on one scenario
+        n = args.n_agents or default_n(args.scenario)
+        r = evaluate_references([(args.scenario, n, args.method)], args)[(args.scenario, n)][args.method]
+        print(f"{args.method} on {args.scenario} (n={n}, {args.env_version}): arrival {r['arrival_rate']:.1f}%  "
+              f"collision {r['collision_rate']:.1f}%  team return {r['team_return']:.2f}  discounted "
+              f"{r['discounted_team_return']:.3f}  ({r['episodes']} episodes)")
+        return 0
     runs = find_runs(args.runs, args.only)
     if not runs:
         print(f"evaluate.py: no run folders (config.json) under {args.runs}", file=sys.stderr)
-    written = plot_learning_curves(runs, args)
+    version_runs = [r for r in runs if run_key(r)["env_version"] == args.env_version]
+    written = plot_learning_curves(version_runs, args)
     if not args.plots_only:
         results = []
         for run in runs:
@@ -554,9 +798,19 @@ def main(argv=None) -> int:
             print(f"{run['name']}: arrival {result['arrival_rate']:.1f}%  collision {result['collision_rate']:.1f}%  "
                   f"team return {result['team_return']:.2f}  density {density}  "
                   f"({result['episodes']} episodes, {result['mode']}, trained {result['trained_episodes']} episodes)")
-        print(make_tables(results, args))
+        references = {}
+        if args.references:
+            import policies
+
+            cells = [(sc, default_n(sc)) for sc in SCENARIO_LABEL] + [("intersection", n) for n in TABLE2_CAVS]
+            wanted = [(sc, n, name) for sc, n in dict.fromkeys(cells) for name in policies.policy_names()
+                      if name != "rule" or sc in policies.rule_policies()]
+            references = evaluate_references(wanted, args)
+            print(reference_table(references, args))
+        print(make_tables(results, args, references))
+        results = [r for r in results if r["env_version"] == args.env_version]
         written += plot_bars(results, args)
-        fig7_runs = [r for r in runs if os.path.exists(r["checkpoint"]) and run_key(r)["scenario"] == "intersection"
+        fig7_runs = [r for r in version_runs if os.path.exists(r["checkpoint"]) and run_key(r)["scenario"] == "intersection"
                      and run_key(r)["method"] == "intnet" and run_key(r)["n_agents"] == default_n("intersection")]
         fig7_runs.sort(key=lambda r: (not run_key(r)["scheduler"], run_key(r)["horizon"] != 2, run_key(r)["seed"]))
         if fig7_runs:

@@ -63,18 +63,23 @@ METHODS = {
     "commnet": ("baselines", "CommNet"),
     "nocomm": ("baselines", "NoComm"),
 }
-SCENARIO_NAMES = ("highway", "intersection", "merge")
+SCENARIO_NAMES = ("highway", "intersection", "merge", "highway-far")  # env.SCENARIOS; highway-far: a variant
 HORIZONS = range(1, 7)  # Fig. 8 explores H = 1..6
 OPTIMIZERS = ("rmsprop", "adam")
+ENV_VERSIONS = ("v2", "v1")  # env.VERSIONS (not imported here: env.py pulls in highway-env)
 EVAL_SEED_OFFSET = 10**9
 """Evaluation episode i uses env seed EVAL_SEED_OFFSET + i; training env seeds are < 10**9."""
+ACTION_NAMES = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")  # env.py's meta-actions 0..4
+ACTION_SHARE_FIELDS = [f"share_{a}" for a in ACTION_NAMES]
+"""progress.csv / runs.csv: fraction of active agent-steps taking each action (a constant policy shows as 1.0)."""
 EXIT_BAD_ARGS, EXIT_NONFINITE, EXIT_INTERRUPTED = 2, 3, 130
 
 
 @dataclass
 class Args:
     scenario: str = "highway"
-    """scenario of env.py (Table IV): highway | intersection | merge"""
+    """scenario of env.py (Table IV): highway | intersection | merge, or highway-far (the highway with a
+    1000 m destination, a variant that the best constant action cannot solve)"""
     method: str = "intnet"
     """intnet | magic | ic3net | commnet | nocomm (model classes of intnet.py / baselines.py)"""
     seed: int = 0
@@ -88,6 +93,9 @@ class Args:
     """IntNet prediction horizon H (1..6, Fig. 8); ignored by the baselines"""
     no_scheduler: bool = False
     """switch the learned scheduler off: fully connected within comm range (Table III)"""
+    env_version: str = "v2"
+    """scenario definition of env.py: v2 (highway-env's rewards, arrival that pays, a solvable
+    intersection) | v1 (session 1's raw reward; how the runs committed before v2 were trained)"""
     n_agents: Optional[int] = None
     """number of CAVs (default: the scenario's, Table IV; Table II uses 2..10 in the intersection)"""
     out: str = "runs"
@@ -172,7 +180,8 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__.split("\n")[0],
         epilog=f"Training episode k uses env/torch seeds drawn from SeedSequence([seed, k]) (env seeds "
         f"< 10**9); evaluate.py uses env seeds >= {EVAL_SEED_OFFSET}, so the two never overlap.",
-        choices={"scenario": SCENARIO_NAMES, "method": tuple(METHODS), "horizon": tuple(HORIZONS), "optimizer": OPTIMIZERS},
+        choices={"scenario": SCENARIO_NAMES, "method": tuple(METHODS), "horizon": tuple(HORIZONS), "optimizer": OPTIMIZERS,
+                 "env_version": ENV_VERSIONS},
     )
 
 
@@ -227,13 +236,18 @@ def build_model(method: str, obs_dim: int, n_actions: int, cfg):
 
 
 def env_kwargs(args: Args) -> dict:
-    return dict(scenario=args.scenario, n_cavs=args.n_agents)
+    return dict(scenario=args.scenario, n_cavs=args.n_agents, version=args.env_version)
 
 
-def make_env(scenario: str, n_cavs=None, render_mode=None):
+def make_env(scenario: str, n_cavs=None, render_mode=None, version="v2"):
     import env as env_module
 
-    return env_module.make_env(scenario, n_cavs=n_cavs, render_mode=render_mode)
+    return env_module.make_env(scenario, n_cavs=n_cavs, render_mode=render_mode, version=version)
+
+
+def saved_args(config: dict) -> Args:
+    """Args of a saved run; runs saved before env_version existed were trained on v1."""
+    return Args(**{"env_version": "v1", **config})
 
 
 def episode_seeds(run_seed: int, episode_index: int) -> tuple[int, int]:
@@ -285,7 +299,11 @@ def run_episode(env, model, env_seed: int, torch_seed: int, greedy: bool = False
       active (T, N) bool         agent acted at step t (in env.agents before the step)
       next_alive (T, N) bool     agent acted at t and was neither terminated nor absent after it
       comm_mask (T, N, N) bool   env.comm_mask the decision at t was taken with
-      actions (T, N) int64, log_prob (T, N) float32, rewards (T, N) float32, team_reward (T,) float32
+      actions (T, N) int64, log_prob, entropy, value (T, N) float32 (the policy's, at each decision)
+      rewards (T, N) float32         the PettingZoo rewards (acting agents only; 0 elsewhere)
+      cav_rewards (T, N) float32     every CAV's reward, arrived ones included (infos["cav_rewards"])
+      team_reward (T,) float32; tail_steps (T,) int64, tail_reward (T,) float32: nonzero at the last
+                                 step of an episode that ended because every CAV arrived (env.py v2)
       adjacency (T, R, N, N) bool  links used in each comm round (R = 0 for No-Comm)
       draws dict[str, (T, ...)]  the model's out.draws, B axis removed, to replay the exact rollout
       metrics dict               env.episode_metrics plus graph-density counts
@@ -296,7 +314,8 @@ def run_episode(env, model, env_seed: int, torch_seed: int, greedy: bool = False
     obs_dim = env.observation_space(agents[0]).shape[0]
     obs_dict, _ = env.reset(seed=env_seed)
     obs, valid = _stack_agents(obs_dict, agents, (obs_dim,), np.float32)
-    record = {k: [] for k in ("active", "next_alive", "comm_mask", "actions", "log_prob", "rewards", "team_reward", "adjacency")}
+    record = {k: [] for k in ("active", "next_alive", "comm_mask", "actions", "log_prob", "rewards", "team_reward",
+                              "cav_rewards", "tail_steps", "tail_reward", "entropy", "value", "adjacency")}
     obs_list, valid_list, draws_list = [obs], [valid], []
     state = model.initial_state(1, len(agents))
     t = 0
@@ -312,14 +331,19 @@ def run_episode(env, model, env_seed: int, torch_seed: int, greedy: bool = False
             obs_dict, rewards, terms, truncs, infos = env.step({a: int(action[i]) for i, a in enumerate(agents) if active[i]})
             obs, valid = _stack_agents(obs_dict, agents, (obs_dim,), np.float32)
             terminated, _ = _stack_agents(terms, agents, (), bool)
-            team = next(iter(infos.values()))["team_reward"]
+            info = next(iter(infos.values()))  # the team-level entries are the same in every agent's info
             record["active"].append(active)
             record["next_alive"].append(active & valid & ~terminated)
             record["comm_mask"].append(comm)
             record["actions"].append(action.astype(np.int64))
             record["log_prob"].append(out.log_prob[0].numpy().astype(np.float32))
+            record["entropy"].append(out.entropy[0].numpy().astype(np.float32))
+            record["value"].append(out.value[0].numpy().astype(np.float32))
             record["rewards"].append(_stack_agents(rewards, agents, (), np.float32)[0])
-            record["team_reward"].append(np.float32(team))
+            record["team_reward"].append(np.float32(info["team_reward"]))
+            record["cav_rewards"].append(np.asarray(info["cav_rewards"], dtype=np.float32))
+            record["tail_steps"].append(np.int64(info["tail_steps"]))
+            record["tail_reward"].append(np.float32(info.get("tail_reward", 0.0)))
             adj = [a[0].numpy() > 0.5 for a in out.adjacency]
             record["adjacency"].append(np.stack(adj) if adj else np.zeros((0, len(agents), len(agents)), dtype=bool))
             draws_list.append({k: v[0].numpy() for k, v in out.draws.items()})
@@ -347,7 +371,8 @@ def build_env_and_model(method: str, env_spec: dict, cfg_dict: dict, state_dict:
     """One env and one model (weights from `state_dict`, numpy arrays, if given) for rollouts."""
     import intnet
 
-    env = make_env(env_spec["scenario"], n_cavs=env_spec.get("n_cavs"), render_mode=env_spec.get("render_mode"))
+    env = make_env(env_spec["scenario"], n_cavs=env_spec.get("n_cavs"), render_mode=env_spec.get("render_mode"),
+                   version=env_spec.get("version", "v2"))
     agent = env.possible_agents[0]
     model = build_model(method, env.observation_space(agent).shape[0], env.action_space(agent).n, intnet.IntNetConfig(**cfg_dict))
     if state_dict is not None:
@@ -409,8 +434,9 @@ def pack_episodes(episodes: list[dict]) -> dict:
     are filled first-fit, longest episode first, with C = longest episode + 1, so the many short
     episodes of early training share rows instead of each padding to the longest one.
 
-    Returns tensors: obs (B, C+1, N, O); active, next_alive, actions, log_prob, rewards (B, C, N);
-    comm_mask (B, C, N, N); team_reward (B, C); starts (B, C) bool; draws {key: (B, C, ...)};
+    Returns tensors: obs (B, C+1, N, O); active, next_alive, actions, log_prob, rewards, cav_rewards
+    (B, C, N); comm_mask (B, C, N, N); team_reward, tail_steps, tail_reward (B, C); running (B, C)
+    bool (a step of some episode, not a gap); starts (B, C) bool; draws {key: (B, C, ...)};
     env_steps (int) and layout [(row, first slot)] per episode, in the order given.
     """
     lengths = [len(e["actions"]) for e in episodes]
@@ -433,8 +459,10 @@ def pack_episodes(episodes: list[dict]) -> dict:
             out[row, first: first + len(a)] = a
         return torch.from_numpy(out)
 
-    keys = ("active", "next_alive", "comm_mask", "actions", "log_prob", "rewards", "team_reward")
+    keys = ("active", "next_alive", "comm_mask", "actions", "log_prob", "rewards", "team_reward", "cav_rewards",
+            "tail_steps", "tail_reward")
     batch = {k: pack(lambda e, k=k: e[k]) for k in keys}
+    batch["running"] = pack(lambda e: np.ones(len(e["actions"]), dtype=bool))  # the episode's own steps
     batch["obs"] = pack(lambda e: e["obs"], extra=1)  # T + 1 observations: the last lands in the gap slot
     batch["draws"] = {k: pack(lambda e, k=k: e["draws"][k]) for k in episodes[0]["draws"]}
     starts = np.zeros((B, capacity), dtype=bool)
@@ -470,6 +498,52 @@ def replay(model, batch: dict):
     return stack(log_prob), stack(entropy), stack(value), (stack(predicted) if predicted else None)
 
 
+def tail_value(tail_steps, tail_reward, gamma: float):
+    """Discounted value, seen from the step after an episode's last one, of the `tail_steps` steps
+    that an all-arrived episode skips (env.py v2): each would pay `tail_reward` to every CAV.
+    sum_{j=0}^{L-1} gamma^j * r = r * (1 - gamma^L) / (1 - gamma) (r * L when gamma = 1)."""
+    tail_steps = torch.as_tensor(tail_steps, dtype=torch.float32)
+    tail_reward = torch.as_tensor(tail_reward, dtype=torch.float32)
+    if gamma == 1.0:
+        return tail_reward * tail_steps
+    return tail_reward * (1 - gamma**tail_steps) / (1 - gamma)
+
+
+def credited_returns(rewards, active, running, tail_steps, tail_reward, gamma: float, credit: str = "episode"):
+    """R_i^t of Eq. (7): the discounted return credited to agent i's action at step t.
+
+    rewards (B, T, N): what agent i is paid at each step (the team reward broadcast, or its own);
+    active (B, T, N): agent acted; running (B, T): a step of an episode (False in gaps);
+    tail_steps, tail_reward (B, T): nonzero at an episode's last step when it ended early because
+    every CAV arrived. -> (B, T, N)
+
+    credit="episode" (v2): the return runs to the end of the *episode*, not to the agent's own
+    arrival, so it includes what the agent (or the team) earns after the agent has arrived, plus
+    the discounted value of the skipped steps; arriving sooner is then never worse than later.
+    credit="own" (v1, session 1's trainer): the return stops at the agent's own last step.
+    """
+    import intnet
+
+    if credit == "own":
+        mask = active.float()
+        return intnet.discounted_returns(rewards * mask, mask, gamma)
+    mask = running.float()[:, :, None].expand_as(rewards)
+    # The skipped steps enter as a terminal value folded into the last step's reward:
+    # R_{T-1} = r_{T-1} + gamma * V_tail, exactly as if the episode had run on to the step limit.
+    rewards = rewards + gamma * tail_value(tail_steps, tail_reward, gamma)[:, :, None]
+    return intnet.discounted_returns(rewards * mask, mask, gamma)
+
+
+def explained_variance(value, returns, mask) -> float:
+    """1 - Var(R - V) / Var(R) over the masked entries (1 = the critic predicts the returns; 0 =
+    no better than their mean; NaN when the returns do not vary)."""
+    keep = mask.bool()
+    v, r = value.detach()[keep], returns.detach()[keep]
+    if r.numel() < 2 or float(r.var()) == 0.0:
+        return float("nan")
+    return float(1.0 - (r - v).var() / r.var())
+
+
 def compute_losses(model, batch: dict, args: Args) -> dict:
     """Eq. (7) actor-critic loss (+ Eq. (6) observation-prediction loss when the model predicts)."""
     import intnet
@@ -478,11 +552,16 @@ def compute_losses(model, batch: dict, args: Args) -> dict:
     mask = batch["active"].float()
     if model.reward_type == "team":  # cooperative team reward, broadcast to every agent
         rewards = batch["team_reward"][:, :, None].expand_as(mask)
-    else:  # per-agent rewards
+    elif args.env_version == "v1":  # per-agent rewards, as the PettingZoo rewards dict gives them
         rewards = batch["rewards"]
-    returns = intnet.discounted_returns(rewards * mask, mask, args.gamma)
+    else:  # per-agent rewards of every CAV, arrived ones included (they keep earning)
+        rewards = batch["cav_rewards"]
+    credit = "own" if args.env_version == "v1" else "episode"
+    returns = credited_returns(rewards, batch["active"], batch["running"], batch["tail_steps"], batch["tail_reward"],
+                               args.gamma, credit)
     ac_loss = intnet.actor_critic_loss(log_prob, value, returns, mask, args.value_coeff)
-    losses = {"ac_loss": ac_loss, "entropy": (entropy * mask).sum() / mask.sum().clamp(min=1)}
+    losses = {"ac_loss": ac_loss, "entropy": (entropy * mask).sum() / mask.sum().clamp(min=1),
+              "explained_variance": explained_variance(value, returns, mask)}
     loss = ac_loss - args.entropy_coeff * losses["entropy"]
     if predicted is not None:  # f_obs against the real next observation, where one exists
         losses["obs_loss"] = intnet.obs_prediction_loss(predicted, batch["obs"][:, 1:], batch["next_alive"])
@@ -537,7 +616,7 @@ def load_checkpoint(path: str) -> dict:
 
 
 CSV_FIELDS = ["update", "episodes", "env_steps", "wall_s", "arrival_rate", "collision_rate", "team_return",
-              "episode_len", "loss", "ac_loss", "obs_loss", "entropy", "grad_norm", "graph_density",
+              "episode_len", "loss", "ac_loss", "obs_loss", "entropy", "explained_variance", *ACTION_SHARE_FIELDS, "grad_norm", "graph_density",
               "graph_density_step_mean", "links_outside_range", "replay_logprob_err", "collect_s", "learn_s",
               "episodes_per_s", "env_steps_per_s"]
 
@@ -565,7 +644,27 @@ def update_stats(episodes: list[dict]) -> dict:
         "graph_density": used / possible if possible and metrics[0]["comm_rounds"] else float("nan"),
         "graph_density_step_mean": float(np.mean(ratios)) if ratios else float("nan"),
         "links_outside_range": sum(m["links_outside_range"] for m in metrics),
+        **action_shares(episodes),
     }
+
+
+def action_shares(episodes: list[dict]) -> dict:
+    """Fraction of active agent-steps that took each action, pooled over the episodes."""
+    counts = np.zeros(len(ACTION_NAMES))
+    for e in episodes:
+        counts += np.bincount(e["actions"][e["active"]], minlength=len(ACTION_NAMES))[: len(ACTION_NAMES)]
+    shares = counts / max(counts.sum(), 1)
+    return {field: float(share) for field, share in zip(ACTION_SHARE_FIELDS, shares)}
+
+
+def discounted_team_return(episode: dict, gamma: float) -> float:
+    """R^0 of the team reward of one recorded episode, skipped all-arrived steps included: the
+    quantity the team-reward learners maximise (credited_returns at t = 0)."""
+    team = torch.as_tensor(episode["team_reward"], dtype=torch.float32)[None, :, None]
+    ones = torch.ones(team.shape[:2], dtype=torch.bool)
+    tail_steps = torch.as_tensor(episode["tail_steps"])[None]
+    tail_reward = torch.as_tensor(episode["tail_reward"])[None]
+    return float(credited_returns(team, ones[..., None], ones, tail_steps, tail_reward, gamma)[0, 0, 0])
 
 
 def throughput(progress_csv: str, skip_updates: int = 1) -> dict:
@@ -620,7 +719,7 @@ class _StopRequest:
 def resolve_resume(args: Args, explicit: set) -> tuple[Args, dict]:
     """Continue a run: its saved config wins; only --episodes (the budget) may change."""
     ckpt = load_checkpoint(args.resume)
-    saved = Args(**ckpt["config"])
+    saved = saved_args(ckpt["config"])
     for name in sorted(explicit - {"resume", "episodes"}):
         if getattr(args, name) != getattr(saved, name):
             raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)} conflicts with the "
@@ -650,7 +749,7 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
             return EXIT_BAD_ARGS
     # Build one env first: a CAV count the scenario does not support fails here, before any work.
     try:
-        probe = make_env(args.scenario, n_cavs=args.n_agents)
+        probe = make_env(args.scenario, n_cavs=args.n_agents, version=args.env_version)
     except ValueError as err:
         print(f"train.py: error: {err}", file=sys.stderr)
         return EXIT_BAD_ARGS
@@ -773,7 +872,7 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
             stats = update_stats(episodes)
             row = {"update": progress["updates"], "episodes": progress["episodes"], "env_steps": progress["env_steps"],
                    "wall_s": round(progress["wall_s"], 3), **stats,
-                   **{k: float(v) for k, v in losses.items()}, "obs_loss": float(losses.get("obs_loss", float("nan"))),
+                   **{k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in losses.items()}, "obs_loss": float(losses["obs_loss"].detach()) if "obs_loss" in losses else float("nan"),
                    "grad_norm": float(grad_norm), "collect_s": round(t1 - t0, 4), "learn_s": round(t2 - t1, 4),
                    "episodes_per_s": len(episodes) / (t2 - t0), "env_steps_per_s": batch["env_steps"] / (t2 - t0)}
             with open(csv_path, "a", newline="") as fh:

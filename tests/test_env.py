@@ -9,6 +9,7 @@ from highway_env.vehicle.controller import MDPVehicle
 from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 import env as E
+from conftest import place
 from env import COMM_RANGE, LIDAR_RANGE, LIDAR_RAYS, SCENARIOS, lidar_scan, make_env, observation_layout
 
 SCENARIO_NAMES = list(SCENARIOS)
@@ -206,7 +207,8 @@ def test_collision_ends_episode_for_everyone():
     metrics = infos["cav_0"]["episode"]
     assert metrics["collided"] and not metrics["arrived_all"] and metrics["steps"] == 1
     w_speed, w_col = SCENARIOS["highway"]["reward_weights"][:2]
-    assert rewards["cav_0"] <= w_col + w_speed  # the collision term is paid
+    # the collision term is paid: normalised (v2), a crash at full speed maps to w_speed / (w_speed - w_col)
+    assert rewards["cav_0"] <= w_speed / (w_speed - w_col) + 1e-9
     assert infos["cav_0"]["team_reward"] == pytest.approx(np.mean(list(rewards.values())))
 
 
@@ -266,19 +268,25 @@ def test_destinations_drawn_from_seed_and_never_the_entry():
     assert len(exits) == 12  # every (entry, exit) pair with exit != entry occurs
 
 
-def test_reward_components_and_team_reward():
-    env = make_env("merge")
+def test_v1_reward_components_and_team_reward():
+    """v1 (session 1's raw weighted sum) on a real merge step with a slow CAV on the merge lane (merge
+    term paid by everyone) and one below the speed range (speed term clipped to 0); v2: tests/test_rewards.py."""
+    env = make_env("merge", version="v1")
     env.reset(seed=2)
     core = env.core
+    place(core, core.controlled_vehicles[0], ("b", "c", 2), 30.0, 12.0)   # on the merge lane, below its target
+    place(core, core.controlled_vehicles[1], ("a", "b", 1), 150.0, 10.0)  # far below the 20 m/s minimum
     _, rewards, terms, _, infos = env.step({a: 1 for a in env.agents})
-    if not any(terms.values()):
-        w_speed, _, _, w_merge = SCENARIOS["merge"]["reward_weights"]
-        lo, hi = SCENARIOS["merge"]["speed_range"]
-        merge_cost = core._merge_cost()
-        for i, agent in enumerate(env.possible_agents):
-            speed = core.controlled_vehicles[i].speed
-            expected = w_speed * np.clip((speed - lo) / (hi - lo), 0, 1) + w_merge * merge_cost
-            assert rewards[agent] == pytest.approx(expected)
+    assert not any(terms.values())
+    w_speed, _, _, w_merge = SCENARIOS["merge"]["reward_weights"]
+    lo, hi = SCENARIOS["merge"]["speed_range"]
+    merge_cost = core._merge_cost()
+    assert merge_cost > 0 and core.controlled_vehicles[1].speed < lo
+    for i, agent in enumerate(env.possible_agents):
+        speed = core.controlled_vehicles[i].speed
+        expected = w_speed * np.clip((speed - lo) / (hi - lo), 0, 1) + w_merge * merge_cost
+        assert rewards[agent] == pytest.approx(expected)
+    assert rewards["cav_1"] == pytest.approx(w_merge * merge_cost)
     assert infos["cav_0"]["team_reward"] == pytest.approx(sum(rewards.values()) / len(env.possible_agents))
 
 

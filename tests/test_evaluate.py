@@ -52,6 +52,12 @@ def test_tables_and_figures_from_the_checkpoints(evaluated):
     assert intnet_row.split("|")[3].strip().endswith("(n=1)")  # the intersection cell has one seed
     assert "missing runs:" in table1 and "magic/intersection" in table1 and "intnet/highway" in table1
     assert "actions sampled" in table1 and "env seeds 1000000000+i" in table1
+    # floor and ceiling rows on the same test seeds, in Table I and in their own table
+    for label in ("*rule (privileged)*", "*random*", "*always SLOWER*", "*always FASTER*"):
+        assert f"| {label} |" in table1
+    assert "best constant action per scenario: Highway: constant:" in table1
+    reference = (results / "reference_policies.md").read_text()
+    assert reference.count("| Intersection |") == 7 * len(evaluate.TABLE2_CAVS)  # 5 constants, random, rule
     table2 = (results / "table2_scalability.md").read_text()
     row4 = next(line for line in table2.splitlines() if line.startswith("| 4 |"))
     assert row4.count("(n=1)") == 2  # IntNet and IC3Net at the default 4 CAVs
@@ -81,7 +87,7 @@ def test_evaluation_is_cached_and_repeatable(runs_dir, evaluated, tmp_path):
     first = json.loads(cache.read_text())
     # --force re-plays the same seeded test episodes in one process: identical numbers
     again = run_script("evaluate.py", "--runs", str(runs_dir / "intersection__intnet__0"), "--results", str(tmp_path),
-                       "--episodes", "3", "--workers", "1", "--force")
+                       "--episodes", "3", "--workers", "1", "--force", "--no-references")
     assert again.returncode == 0, again.stderr
     second = json.loads(cache.read_text())
     assert first["per_episode"] == second["per_episode"]
@@ -89,7 +95,7 @@ def test_evaluation_is_cached_and_repeatable(runs_dir, evaluated, tmp_path):
 
 def test_greedy_mode_is_stated(runs_dir, tmp_path):
     result = run_script("evaluate.py", "--runs", str(runs_dir), "--only", "*ic3net*", "--results", str(tmp_path),
-                        "--episodes", "2", "--workers", "1", "--greedy")
+                        "--episodes", "2", "--workers", "1", "--greedy", "--no-references")
     assert result.returncode == 0, result.stderr
     assert "actions greedy (argmax)" in (tmp_path / "table1_arrival.md").read_text()
     assert (runs_dir / "intersection__ic3net__0" / "eval_greedy_2.json").exists()
@@ -130,7 +136,33 @@ def fake_result(scenario, method, seed, arrival, n_agents=None, horizon=2, sched
     return {"run": f"{scenario}__{method}__{seed}", "scenario": scenario, "method": method, "seed": seed,
             "n_agents": n_agents or evaluate.default_n(scenario), "horizon": horizon, "scheduler": scheduler,
             "trained_episodes": 1000, "mode": "sampled", "episodes": 100, "eval_seeds": "", "arrival_rate": arrival,
-            "collision_rate": 100.0 - arrival, "team_return": 0.0, "graph_density": density, "links_outside_range": 0}
+            "collision_rate": 100.0 - arrival, "team_return": 0.0, "graph_density": density, "links_outside_range": 0,
+            "env_version": "v2", "per_episode": [{"arrived_all": i < arrival} for i in range(100)]}
+
+
+def fake_reference(policy, arrival, scenario="highway"):
+    return {**fake_result(scenario, policy, None, arrival), "run": f"reference:{policy}", "discounted_team_return": 1.0}
+
+
+def test_learned_cell_that_does_not_beat_the_best_constant_is_flagged(tmp_path):
+    """A learned highway cell at the best constant's arrival rate (or within its 95% interval) is
+    marked; one clearly above is not; runs of another scenario version stay out of the tables."""
+    refs = {("highway", 4): {"constant:SLOWER": fake_reference("constant:SLOWER", 92.0),
+                             "constant:FASTER": fake_reference("constant:FASTER", 33.0),
+                             "rule": fake_reference("rule", 99.0)}}
+    args = evaluate.Args(results=str(tmp_path))
+    results = [fake_result("highway", "nocomm", 0, 92.0), fake_result("highway", "intnet", 0, 100.0),
+               {**fake_result("highway", "magic", 0, 100.0), "env_version": "v1"}]
+    evaluate.make_tables(results, args, refs)
+    table1 = (tmp_path / "table1_arrival.md").read_text()
+    row = lambda label: next(line for line in table1.splitlines() if line.startswith(f"| {label}"))  # noqa: E731
+    assert row("No Comm").split("|")[2].strip() == "92.0 (n=1) †"
+    assert "†" not in row("IntNet") and "100.0 (n=1)" in row("IntNet")
+    assert row("MAGIC").split("|")[2].strip() == "-"  # a v1 run is not a v2 cell
+    assert "| *always SLOWER* | 92.0 |" in table1 and "| *rule (privileged)* | 99.0 |" in table1
+    assert "Highway: constant:SLOWER 92.0%" in table1 and "nocomm/highway" in table1
+    assert evaluate.beats_floor([fake_result("highway", "x", 0, 97.0)], 92.0) is False  # 97/100: CI reaches 92
+    assert evaluate.beats_floor([fake_result("highway", "x", 0, 99.0)], 92.0) is True
 
 
 def test_tables_are_built_from_whatever_runs_exist(tmp_path):

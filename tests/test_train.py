@@ -48,7 +48,7 @@ def same_params(a, b):
 # ---------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("flags, expected", [
     (["--method", "foo"], "choose from 'intnet', 'magic', 'ic3net', 'commnet', 'nocomm'"),
-    (["--scenario", "city"], "choose from 'highway', 'intersection', 'merge'"),
+    (["--scenario", "city"], "choose from 'highway', 'intersection', 'merge', 'highway-far'"),
     (["--episodes", "0"], "--episodes must be a positive integer"),
     (["--horizon", "7"], "choose from 1, 2, 3, 4, 5, 6"),
 ])
@@ -103,6 +103,11 @@ def test_run_folder_contents(short_run):
     assert all(float(r["replay_logprob_err"]) < 1e-4 for r in rows)  # the learner replayed the rollout exactly
     assert all(int(r["links_outside_range"]) == 0 for r in rows)  # no message crossed the 60 m range
     assert all(np.isfinite(float(r["obs_loss"])) for r in rows)  # IntNet's predictor is trained (Eq. 6)
+    # what shows a collapsed policy: entropy, the critic's explained variance, the action shares
+    assert all(0 < float(r["entropy"]) <= np.log(5) + 1e-6 and float(r["explained_variance"]) <= 1 for r in rows)
+    shares = np.array([[float(r[f]) for f in train.ACTION_SHARE_FIELDS] for r in rows])
+    assert np.allclose(shares.sum(1), 1.0) and (shares >= 0).all()
+    assert config["args"]["env_version"] == "v2"
     assert not [f for f in os.listdir(short_run) if ".tmp" in f]
 
 
@@ -149,20 +154,48 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path):
     assert all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
 
 
+def wait_for(condition, proc, timeout, poll=0.2):
+    """Poll `condition()` until it holds (True), `proc` exits or `timeout` seconds pass (False)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        if condition():
+            return True
+        time.sleep(poll)
+    return condition()
+
+
+def logged_updates(csv_path) -> int:
+    """Rows of progress.csv written so far (one per completed update)."""
+    return max(len(csv_path.read_text().splitlines()) - 1, 0) if csv_path.exists() else 0
+
+
 def test_ctrl_c_saves_a_resumable_checkpoint(tmp_path):
-    proc = subprocess.Popen([sys.executable, "train.py", *TINY, "--method", "nocomm", "--episodes", "100000",
-                             "--workers", "1", "--checkpoint-every", "100000", "--out", str(tmp_path)],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    csv_path = tmp_path / "intersection__nocomm__0" / "progress.csv"
-    deadline = time.time() + 120
-    while time.time() < deadline and (not csv_path.exists() or len(csv_path.read_text().splitlines()) < 3):
-        time.sleep(0.2)
-    proc.send_signal(signal.SIGINT)
-    _, stderr = proc.communicate(timeout=60)
+    """SIGINT once two updates are logged: exit code 130, a message naming --resume, and a checkpoint that
+    records every logged update. Waits for the progress rows (not a fixed time), and never leaves the run
+    (or its worker processes) behind."""
+    run_dir = tmp_path / "intersection__nocomm__0"
+    csv_path = run_dir / "progress.csv"
+    stderr_path = tmp_path / "stderr.txt"
+    with open(stderr_path, "w") as stderr_file:  # a file, not a pipe: the progress bar cannot fill it and block
+        proc = subprocess.Popen([sys.executable, "train.py", *TINY, "--method", "nocomm", "--episodes", "100000",
+                                 "--workers", "1", "--checkpoint-every", "100000", "--out", str(tmp_path)],
+                                cwd=ROOT, stdout=subprocess.DEVNULL, stderr=stderr_file, text=True,
+                                start_new_session=True)  # its own process group, so the finally reaches the workers
+        try:
+            started = wait_for(lambda: logged_updates(csv_path) >= 2, proc, timeout=300)
+            assert started, f"no 2 progress rows (exit code {proc.poll()}): {stderr_path.read_text()[-2000:]}"
+            proc.send_signal(signal.SIGINT)
+            proc.wait(timeout=120)
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+    stderr = stderr_path.read_text()
     assert proc.returncode == train.EXIT_INTERRUPTED, stderr
     assert "interrupted" in stderr and "--resume" in stderr
-    ckpt = train.load_checkpoint(str(csv_path.parent))
-    assert ckpt["progress"]["updates"] >= 2 and ckpt["episodes"] == int(read_rows(csv_path.parent)[-1]["episodes"])
+    ckpt = train.load_checkpoint(str(run_dir))
+    rows = read_rows(run_dir)
+    assert ckpt["progress"]["updates"] == len(rows) >= 2 and ckpt["episodes"] == int(rows[-1]["episodes"])
 
 
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
