@@ -1,4 +1,4 @@
-"""Shared test helpers of the model tests."""
+"""Shared test helpers: the model tests' masks and step loop, the env tests' vehicle placement."""
 
 import pytest
 import torch
@@ -28,3 +28,16 @@ def run_steps(model, obs, comm_mask, active, draws=None, greedy=False, state=Non
                            draws=None if draws is None else draws[t], greedy=greedy)
         outs.append(out)
     return outs
+
+
+def place(core, vehicle, lane_index, x, speed):
+    """Put a highway-env vehicle at longitudinal x of a lane, aligned with it, driving (and targeting) `speed`."""
+    lane = core.road.network.get_lane(lane_index)
+    vehicle.position, vehicle.heading, vehicle.speed = lane.position(x, 0.0), lane.heading_at(x), speed
+    vehicle.lane_index = vehicle.target_lane_index = lane_index
+    vehicle.lane = lane
+    if hasattr(vehicle, "speed_index"):  # a CAV (MDPVehicle): its target is one of the 3 target speeds
+        vehicle.speed_index = vehicle.speed_to_index(speed)
+        vehicle.target_speed = vehicle.index_to_speed(vehicle.speed_index)
+    else:
+        vehicle.target_speed = speed
