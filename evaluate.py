@@ -54,7 +54,7 @@ SCENARIO_LABEL = {"highway": "Highway", "intersection": "Intersection", "merge":
                   "highway-far": "Highway 1000 m (variant)"}
 TABLE2_CAVS = [2, 4, 6, 8, 10]
 FIG8_HORIZONS = [1, 2, 3, 4, 5, 6]
-EVAL_FORMAT = 2  # cached evaluations of an older format are recomputed
+EVAL_FORMAT = 3  # cached evaluations of an older format are recomputed (3: v1 individual-reward critics judged on v1 rewards)
 
 
 @dataclass
@@ -190,7 +190,7 @@ def evaluate_run(run: dict, args: Args) -> dict:
     reward_type = run["config"].get("reward_type", "team")
     result = {"run": run["name"], **run_key(run), "trained_episodes": trained,
               **summarise(episodes, args, reward_type=reward_type, gamma=run["config"]["args"]["gamma"],
-                          credit="own" if run_key(run)["env_version"] == "v1" else "episode"),
+                          env_version=run_key(run)["env_version"]),
               "checkpoint_mtime": mtime, "format": EVAL_FORMAT}
     with open(cache + ".tmp", "w") as fh:
         json.dump(result, fh)
@@ -199,13 +199,13 @@ def evaluate_run(run: dict, args: Args) -> dict:
 
 
 def summarise(episodes: list[dict], args: Args, reward_type: Optional[str] = None, gamma: float = 0.9,
-              credit: str = "episode") -> dict:
+              env_version: str = "v2") -> dict:
     """Metrics of a set of test episodes (learned or reference), shared by every row of every table.
 
     Besides the paper's metrics: the discounted team return (what the team-reward learners
     maximise, train.discounted_team_return), the action shares (a constant policy shows 1.0), and
     for learned policies the mean policy entropy and the critic's explained variance on the test
-    episodes (values against the returns the trainer would credit, train.credited_returns).
+    episodes (values against the returns the trainer would credit, train.episode_returns).
     """
     mode = "greedy" if args.greedy else "sampled"
     per_episode = []
@@ -231,16 +231,16 @@ def summarise(episodes: list[dict], args: Args, reward_type: Optional[str] = Non
         entropy = np.concatenate([e["entropy"][e["active"]] for e in episodes])
         values, returns = [], []
         for e in episodes:
-            rewards = e["team_reward"][:, None].repeat(e["active"].shape[1], 1) if reward_type == "team" else e["cav_rewards"]
-            running = np.ones(len(e["actions"]), dtype=bool)
-            r = train.credited_returns(torch.as_tensor(rewards)[None], torch.as_tensor(e["active"])[None],
-                                       torch.as_tensor(running)[None], torch.as_tensor(e["tail_steps"])[None],
-                                       torch.as_tensor(e["tail_reward"])[None], gamma, credit)[0]
-            values.append(e["value"][e["active"]])
-            returns.append(r.numpy()[e["active"]])
-        values, returns = np.concatenate(values), np.concatenate(returns)
+            one = {k: torch.as_tensor(e[k])[None] for k in ("active", "team_reward", "rewards", "cav_rewards",
+                                                            "tail_steps", "tail_reward")}
+            one["running"] = torch.ones(one["active"].shape[:2], dtype=torch.bool)
+            active = one["active"][0]
+            returns.append(train.episode_returns(one, reward_type, env_version, gamma)[0][active])
+            values.append(torch.as_tensor(e["value"])[active])
+        values, returns = torch.cat(values), torch.cat(returns)
+        explained = train.explained_variance(values, returns, torch.ones_like(values, dtype=torch.bool))
         result["entropy"] = float(entropy.mean())
-        result["explained_variance"] = float(1 - np.var(returns - values) / np.var(returns)) if np.var(returns) > 0 else None
+        result["explained_variance"] = None if math.isnan(explained) else explained
     result["per_episode"] = per_episode
     return result
 
@@ -341,7 +341,7 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return 100 * (centre - half), 100 * (centre + half)
 
 
-def beats_floor(runs: list[dict], floor: float, metric: str = "arrival_rate") -> Optional[bool]:
+def beats_floor(runs: list[dict], floor: float) -> Optional[bool]:
     """Does a learned cell beat the best constant action beyond its 95% interval? The interval is
     Wilson's over all its test episodes pooled across seeds; None without runs or floor."""
     if not runs or floor is None or math.isnan(floor):
@@ -406,10 +406,15 @@ def budget_note(runs: list[dict]) -> str:
 
 
 REFERENCE_LABEL = {"rule": "*rule (privileged)*", "random": "*random*", **{
-    f"constant:{a}": f"*always {a}*" for a in ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")}}
+    f"constant:{a}": f"*always {a}*" for a in train.ACTION_NAMES}}
 REFERENCE_NOTE = ("rows/columns in italics are reference policies of policies.py on the same test seeds (no "
                   "training): the privileged rule policy reads the simulator's state (a ceiling), random and the "
                   "constant actions read nothing (floors)")
+
+
+def of_version(results: list[dict], version: str) -> list[dict]:
+    """The evaluated runs trained on scenario definition `version` (runs without one are v1)."""
+    return [r for r in results if r.get("env_version", "v1") == version]
 
 
 def reference_names(references: dict) -> list[str]:
@@ -448,7 +453,7 @@ def reference_table(references: dict, args: Args) -> str:
 def make_tables(results: list[dict], args: Args, references: Optional[dict] = None) -> str:
     references = references or {}
     all_results = results
-    results = [r for r in results if r.get("env_version", "v1") == args.env_version]
+    results = of_version(results, args.env_version)
     mode = "greedy (argmax)" if args.greedy else "sampled from the policy"
     common = f"{args.episodes} test episodes per run, env seeds {train.EVAL_SEED_OFFSET}+i; actions {mode}; mean ± std (sample std) over seeds, n = seeds"
     out = []
@@ -808,7 +813,7 @@ def main(argv=None) -> int:
             references = evaluate_references(wanted, args)
             print(reference_table(references, args))
         print(make_tables(results, args, references))
-        results = [r for r in results if r["env_version"] == args.env_version]
+        results = of_version(results, args.env_version)
         written += plot_bars(results, args)
         fig7_runs = [r for r in version_runs if os.path.exists(r["checkpoint"]) and run_key(r)["scenario"] == "intersection"
                      and run_key(r)["method"] == "intnet" and run_key(r)["n_agents"] == default_n("intersection")]

@@ -55,6 +55,8 @@ from typing import Optional
 import numpy as np
 import torch
 
+from policies import ACTIONS
+
 METHODS = {
     # --method -> (module, class). The training loop below never looks at the method name again.
     "intnet": ("intnet", "IntNet"),
@@ -69,7 +71,7 @@ OPTIMIZERS = ("rmsprop", "adam")
 ENV_VERSIONS = ("v2", "v1")  # env.VERSIONS (not imported here: env.py pulls in highway-env)
 EVAL_SEED_OFFSET = 10**9
 """Evaluation episode i uses env seed EVAL_SEED_OFFSET + i; training env seeds are < 10**9."""
-ACTION_NAMES = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")  # env.py's meta-actions 0..4
+ACTION_NAMES = tuple(ACTIONS)  # env.py's meta-actions 0..4, in index order (policies.ACTIONS)
 ACTION_SHARE_FIELDS = [f"share_{a}" for a in ACTION_NAMES]
 """progress.csv / runs.csv: fraction of active agent-steps taking each action (a constant policy shows as 1.0)."""
 EXIT_BAD_ARGS, EXIT_NONFINITE, EXIT_INTERRUPTED = 2, 3, 130
@@ -534,6 +536,26 @@ def credited_returns(rewards, active, running, tail_steps, tail_reward, gamma: f
     return intnet.discounted_returns(rewards * mask, mask, gamma)
 
 
+def episode_returns(batch: dict, reward_type: str, env_version: str, gamma: float):
+    """The returns R_i^t the trainer credits to each action (Eq. 7), for a packed batch or one
+    recorded episode with a leading row axis (tensors as pack_episodes returns them).
+
+    Which reward: "team" = infos["team_reward"] broadcast to every agent; "individual" = each
+    agent's own, i.e. the PettingZoo rewards under v1 and every CAV's reward, arrived ones
+    included, under v2. Which credit rule: v1 stops at the agent's own end, v2 runs to the
+    episode's end (credited_returns). -> (B, T, N)
+    """
+    active = batch["active"]
+    if reward_type == "team":  # cooperative team reward, broadcast to every agent
+        rewards = batch["team_reward"][:, :, None].expand(active.shape)
+    elif env_version == "v1":  # per-agent rewards, as the PettingZoo rewards dict gives them
+        rewards = batch["rewards"]
+    else:  # per-agent rewards of every CAV, arrived ones included (they keep earning)
+        rewards = batch["cav_rewards"]
+    credit = "own" if env_version == "v1" else "episode"
+    return credited_returns(rewards, active, batch["running"], batch["tail_steps"], batch["tail_reward"], gamma, credit)
+
+
 def explained_variance(value, returns, mask) -> float:
     """1 - Var(R - V) / Var(R) over the masked entries (1 = the critic predicts the returns; 0 =
     no better than their mean; NaN when the returns do not vary)."""
@@ -550,15 +572,7 @@ def compute_losses(model, batch: dict, args: Args) -> dict:
 
     log_prob, entropy, value, predicted = replay(model, batch)
     mask = batch["active"].float()
-    if model.reward_type == "team":  # cooperative team reward, broadcast to every agent
-        rewards = batch["team_reward"][:, :, None].expand_as(mask)
-    elif args.env_version == "v1":  # per-agent rewards, as the PettingZoo rewards dict gives them
-        rewards = batch["rewards"]
-    else:  # per-agent rewards of every CAV, arrived ones included (they keep earning)
-        rewards = batch["cav_rewards"]
-    credit = "own" if args.env_version == "v1" else "episode"
-    returns = credited_returns(rewards, batch["active"], batch["running"], batch["tail_steps"], batch["tail_reward"],
-                               args.gamma, credit)
+    returns = episode_returns(batch, model.reward_type, args.env_version, args.gamma)
     ac_loss = intnet.actor_critic_loss(log_prob, value, returns, mask, args.value_coeff)
     losses = {"ac_loss": ac_loss, "entropy": (entropy * mask).sum() / mask.sum().clamp(min=1),
               "explained_variance": explained_variance(value, returns, mask)}
@@ -872,7 +886,7 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
             stats = update_stats(episodes)
             row = {"update": progress["updates"], "episodes": progress["episodes"], "env_steps": progress["env_steps"],
                    "wall_s": round(progress["wall_s"], 3), **stats,
-                   **{k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in losses.items()}, "obs_loss": float(losses["obs_loss"].detach()) if "obs_loss" in losses else float("nan"),
+                   "obs_loss": float("nan"), **{k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in losses.items()},
                    "grad_norm": float(grad_norm), "collect_s": round(t1 - t0, 4), "learn_s": round(t2 - t1, 4),
                    "episodes_per_s": len(episodes) / (t2 - t0), "env_steps_per_s": batch["env_steps"] / (t2 - t0)}
             with open(csv_path, "a", newline="") as fh:
