@@ -1,0 +1,1546 @@
+"""A batched, compiled twin of env.py: B copies of one scenario stepped at once (issue 9).
+
+env.py (highway-env 1.12.1) is the reference simulator; this file re-implements exactly what one
+of its steps does, for arrays of shape (B, vehicles, ...) in float64, with numba-compiled loops
+that follow highway-env's code line by line. Every function below names the highway-env
+function it mirrors. Nothing here is new behaviour: where highway-env has a quirk (an order-
+dependent update, a rotation by +angle where -angle was meant), the quirk is copied, because the
+point is that a policy trained here meets the same world in env.py. tests/test_engine.py and
+`python bench.py parity` step both simulators side by side with the same actions and compare
+every observation, reward, crash, arrival, communication mask and episode end.
+
+Usage::
+
+    engine = BatchedScenario("highway", n_envs=256, seed=0)
+    obs = engine.reset()                               # (B, N, O) float32
+    out = engine.step(actions)                         # actions: (B, N) ints 0..4
+    out.obs, out.rewards, out.acting, out.done, out.episodes   # see StepResult
+
+What is simulated (all of it mirrors highway-env; the "mirrors" line of each function says where):
+- the road network of the scenario (StraightLane, SineLane, CircularLane), built by env.py and
+  copied into flat tables, so the geometry is highway-env's own;
+- CAVs = MDPVehicle (meta-actions, target speeds, lane targets, cascaded steering control),
+  HDVs = IDMVehicle with MOBIL lane changes (the intersection's IDM tuning and RegulatedRoad's
+  priority/yielding rules), obstacles (the merge lane's end);
+- the kinematic bicycle model, pending impacts, lane re-assignment, the separating-axis
+  collision test, all per frame at the scenario's simulation frequency;
+- env.py's LiDAR (ego or world frame), observation layout, rewards (v2 and v1), arrival,
+  removal of arrived CAVs, the intersection's clearing of leaving HDVs, comm_mask, episode
+  end and episode metrics. Finished envs reset automatically (`StepResult.episodes` holds the
+  final metrics of every episode that ended in that step).
+
+The reset mirrors env.py's `_place_vehicles` draw by draw with the same numpy Generator
+(gymnasium's seeding), so `reset` with a seed gives exactly the state env.py's reset gives with
+that seed (tested); `load_state` copies any highway-env state into the engine (for parity).
+
+State layout: S[b, slot, column] float64 and I[b, slot, column] int64, one slot per vehicle in
+highway-env's `road.vehicles` order (the order matters: highway-env updates vehicles one after
+another), then the road's objects. Column names are the constants below.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from gymnasium.utils import seeding
+from numba import njit
+
+import env as reference
+from highway_env.road.lane import AbstractLane, CircularLane, SineLane, StraightLane
+from highway_env.road.regulation import RegulatedRoad
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.controller import ControlledVehicle, MDPVehicle
+from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import Obstacle
+
+# --------------------------------------------------------------------------------------------
+# Constants, read from highway-env's classes (never retyped), and the state's column names.
+# --------------------------------------------------------------------------------------------
+TAU_PURSUIT = ControlledVehicle.TAU_PURSUIT
+KP_A = ControlledVehicle.KP_A
+KP_HEADING = ControlledVehicle.KP_HEADING
+KP_LATERAL = ControlledVehicle.KP_LATERAL
+MAX_STEERING_ANGLE = ControlledVehicle.MAX_STEERING_ANGLE
+MAX_SPEED, MIN_SPEED = Vehicle.MAX_SPEED, Vehicle.MIN_SPEED
+VEHICLE_LENGTH = AbstractLane.VEHICLE_LENGTH  # lane ends/starts are padded by this [m]
+LIDAR_RAYS, LIDAR_RANGE = reference.LIDAR_RAYS, reference.LIDAR_RANGE
+ACTIONS = {0: "LANE_LEFT", 1: "IDLE", 2: "LANE_RIGHT", 3: "FASTER", 4: "SLOWER"}
+LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
+
+# float state S[b, slot, :]
+X, Y, HEADING, SPEED, TARGET_SPEED, STEERING, ACCELERATION, IMPACT_X, IMPACT_Y = range(9)
+DELTA, TIMER, LENGTH, WIDTH, DIAGONAL = range(9, 14)
+N_FLOAT = 14
+# int state I[b, slot, :]; a route is ROUTE_LEN (road, lane id) pairs, lane id -1 = None,
+# ROUTE_LEN -1 = no route (route None), 0 = an emptied route ([]).
+PRESENT, KIND, LANE, TARGET_LANE, SPEED_INDEX, CRASHED, HAS_IMPACT = range(7)
+YIELDING, YIELD_TIMER, ROUTE_LEN, ROUTE = range(7, 11)
+MAX_ROUTE = 4
+N_INT = ROUTE + 2 * MAX_ROUTE
+CAV, HDV, OBSTACLE = 0, 1, 2  # KIND values
+
+# lane table LP[lane, :] (float) and LI[lane, :] (int)
+L_SX, L_SY, L_DX, L_DY, L_LX, L_LY, L_HEADING, L_LENGTH, L_WIDTH = range(9)
+L_AMPLITUDE, L_PULSATION, L_PHASE, L_CX, L_CY, L_RADIUS, L_START_PHASE, L_TURN = range(9, 17)
+L_SPEED_LIMIT, L_PRIORITY = 17, 18
+N_LP = 19
+LI_KIND, LI_ROAD, LI_ID, LI_FORBIDDEN, LI_HAS_LIMIT = range(5)
+STRAIGHT, SINE, CIRCULAR = range(3)
+# road table RI[road, :]: from node, to node, number of lanes, then the lane ids
+R_FROM, R_TO, R_LANES, R_LANE0 = range(4)
+
+# scenario parameters P[:] (float)
+(P_DT, P_FRAMES, P_ACC_MAX, P_COMFORT_ACC_MAX, P_COMFORT_ACC_MIN, P_DISTANCE_WANTED, P_TIME_WANTED,
+ P_POLITENESS, P_LANE_CHANGE_MIN_ACC_GAIN, P_LANE_CHANGE_MAX_BRAKING, P_LANE_CHANGE_DELAY,
+ P_TS0, P_TS1, P_TS2, P_REGULATED, P_REGULATION_EVERY, P_YIELD_LIMIT) = range(17)
+N_P = 17
+SCENARIO_CODE = {"highway": 0, "highway-far": 0, "intersection": 1, "merge": 2}
+
+# --------------------------------------------------------------------------------------------
+# utils.py
+# --------------------------------------------------------------------------------------------
+JIT = dict(cache=True, error_model="numpy", nogil=True)  # numpy semantics: x/0 = inf, not an error
+
+
+@njit(**JIT)
+def wrap_to_pi(x):
+    """utils.wrap_to_pi."""
+    return ((x + np.pi) % (2 * np.pi)) - np.pi
+
+
+@njit(**JIT)
+def not_zero(x):
+    """utils.not_zero (eps 1e-2)."""
+    if abs(x) > 1e-2:
+        return x
+    elif x >= 0:
+        return 1e-2
+    return -1e-2
+
+
+@njit(**JIT)
+def clip(x, lo, hi):
+    """np.clip on a scalar."""
+    return min(max(x, lo), hi)
+
+
+@njit(**JIT)
+def interval_distance(min_a, max_a, min_b, max_b):
+    """utils.interval_distance."""
+    return min_b - max_a if min_a < min_b else min_a - max_b
+
+
+@njit(**JIT)
+def round_half_even(x):
+    """np.round on a scalar (ties to even), as MDPVehicle.speed_to_index uses it."""
+    r = np.floor(x)
+    d = x - r
+    if d > 0.5 or (d == 0.5 and r % 2 == 1):
+        r += 1.0
+    return r
+
+
+# --------------------------------------------------------------------------------------------
+# road/lane.py: StraightLane, SineLane, CircularLane, from the flat lane table.
+# --------------------------------------------------------------------------------------------
+@njit(**JIT)
+def lane_local(LP, LI, lane, px, py):
+    """{Straight,Sine,Circular}Lane.local_coordinates -> (longitudinal, lateral)."""
+    if LI[lane, LI_KIND] == CIRCULAR:
+        dx, dy = px - LP[lane, L_CX], py - LP[lane, L_CY]
+        start = LP[lane, L_START_PHASE]
+        phi = start + wrap_to_pi(np.arctan2(dy, dx) - start)
+        r = np.sqrt(dx * dx + dy * dy)
+        turn = LP[lane, L_TURN]
+        return turn * (phi - start) * LP[lane, L_RADIUS], turn * (LP[lane, L_RADIUS] - r)
+    dx, dy = px - LP[lane, L_SX], py - LP[lane, L_SY]
+    s = dx * LP[lane, L_DX] + dy * LP[lane, L_DY]
+    r = dx * LP[lane, L_LX] + dy * LP[lane, L_LY]
+    if LI[lane, LI_KIND] == SINE:
+        r = r - LP[lane, L_AMPLITUDE] * np.sin(LP[lane, L_PULSATION] * s + LP[lane, L_PHASE])
+    return s, r
+
+
+@njit(**JIT)
+def lane_position(LP, LI, lane, s, r):
+    """{Straight,Sine,Circular}Lane.position(longitudinal, lateral) -> (x, y)."""
+    if LI[lane, LI_KIND] == CIRCULAR:
+        turn = LP[lane, L_TURN]
+        phi = turn * s / LP[lane, L_RADIUS] + LP[lane, L_START_PHASE]
+        radius = LP[lane, L_RADIUS] - r * turn
+        return LP[lane, L_CX] + radius * np.cos(phi), LP[lane, L_CY] + radius * np.sin(phi)
+    if LI[lane, LI_KIND] == SINE:
+        r = r + LP[lane, L_AMPLITUDE] * np.sin(LP[lane, L_PULSATION] * s + LP[lane, L_PHASE])
+    return (LP[lane, L_SX] + s * LP[lane, L_DX] + r * LP[lane, L_LX],
+            LP[lane, L_SY] + s * LP[lane, L_DY] + r * LP[lane, L_LY])
+
+
+@njit(**JIT)
+def lane_heading_at(LP, LI, lane, s):
+    """{Straight,Sine,Circular}Lane.heading_at(longitudinal)."""
+    if LI[lane, LI_KIND] == CIRCULAR:
+        turn = LP[lane, L_TURN]
+        return turn * s / LP[lane, L_RADIUS] + LP[lane, L_START_PHASE] + np.pi / 2 * turn
+    if LI[lane, LI_KIND] == SINE:
+        return LP[lane, L_HEADING] + np.arctan(
+            LP[lane, L_AMPLITUDE] * LP[lane, L_PULSATION]
+            * np.cos(LP[lane, L_PULSATION] * s + LP[lane, L_PHASE]))
+    return LP[lane, L_HEADING]
+
+
+@njit(**JIT)
+def lane_on_lane(LP, lane, s, r, margin):
+    """AbstractLane.on_lane(position, longitudinal, lateral, margin)."""
+    return (abs(r) <= LP[lane, L_WIDTH] / 2 + margin
+            and -VEHICLE_LENGTH <= s < LP[lane, L_LENGTH] + VEHICLE_LENGTH)
+
+
+@njit(**JIT)
+def lane_is_reachable_from(LP, LI, lane, px, py):
+    """AbstractLane.is_reachable_from(position)."""
+    if LI[lane, LI_FORBIDDEN]:
+        return False
+    s, r = lane_local(LP, LI, lane, px, py)
+    return abs(r) <= 2 * LP[lane, L_WIDTH] and 0 <= s < LP[lane, L_LENGTH] + VEHICLE_LENGTH
+
+
+@njit(**JIT)
+def lane_distance(LP, LI, lane, px, py):
+    """AbstractLane.distance(position)."""
+    s, r = lane_local(LP, LI, lane, px, py)
+    return abs(r) + max(s - LP[lane, L_LENGTH], 0.0) + max(0.0 - s, 0.0)
+
+
+@njit(**JIT)
+def closest_lane(LP, LI, px, py, heading):
+    """RoadNetwork.get_closest_lane_index(position, heading): lanes in graph order, first minimum
+    of AbstractLane.distance_with_heading (heading_weight 1)."""
+    best, best_lane = np.inf, 0
+    for lane in range(LP.shape[0]):
+        s, r = lane_local(LP, LI, lane, px, py)
+        angle = abs(wrap_to_pi(heading - lane_heading_at(LP, LI, lane, s)))
+        d = abs(r) + max(s - LP[lane, L_LENGTH], 0.0) + max(0.0 - s, 0.0) + angle
+        if d < best:
+            best, best_lane = d, lane
+    return best_lane
+
+
+# --------------------------------------------------------------------------------------------
+# road/road.py: RoadNetwork.next_lane, Road.neighbour_vehicles.
+# --------------------------------------------------------------------------------------------
+@njit(**JIT)
+def next_lane_given_next_road(LP, LI, RI, road, lane_id, next_road, next_id, px, py):
+    """RoadNetwork.next_lane_given_next_road -> (next lane id in road, distance)."""
+    if RI[road, R_LANES] == RI[next_road, R_LANES]:
+        if next_id < 0:
+            next_id = lane_id
+    else:
+        best = np.inf
+        for k in range(RI[next_road, R_LANES]):
+            d = lane_distance(LP, LI, RI[next_road, R_LANE0 + k], px, py)
+            if d < best:
+                best, next_id = d, k
+    return next_id, lane_distance(LP, LI, RI[next_road, R_LANE0 + next_id], px, py)
+
+
+@njit(**JIT)
+def pop_route(I, b, v):
+    """route.pop(0)."""
+    n = I[b, v, ROUTE_LEN]
+    for k in range(n - 1):
+        I[b, v, ROUTE + 2 * k] = I[b, v, ROUTE + 2 * k + 2]
+        I[b, v, ROUTE + 2 * k + 1] = I[b, v, ROUTE + 2 * k + 3]
+    I[b, v, ROUTE_LEN] = n - 1
+
+
+@njit(**JIT)
+def next_lane(LP, LI, RI, NODE_OUT, I, b, v, current, px, py):
+    """RoadNetwork.next_lane(current, route, position): the lane after `current`, following the
+    vehicle's route (dropping route[0] once it is the current road) or else the closest lane of
+    the next roads; a dead end (no road leaves the node) keeps the current lane."""
+    road, lane_id = LI[current, LI_ROAD], LI[current, LI_ID]
+    to = RI[road, R_TO]
+    next_road, next_id = -1, -1
+    if I[b, v, ROUTE_LEN] > 0:
+        if I[b, v, ROUTE] == road:
+            pop_route(I, b, v)
+        if I[b, v, ROUTE_LEN] > 0 and RI[I[b, v, ROUTE], R_FROM] == to:
+            next_road, next_id = I[b, v, ROUTE], I[b, v, ROUTE + 1]
+    s, _ = lane_local(LP, LI, current, px, py)
+    qx, qy = lane_position(LP, LI, current, s, 0.0)
+    if next_road < 0:
+        if NODE_OUT[to, 0] < 0:  # highway-env: KeyError -> current lane
+            return current
+        best = np.inf
+        for k in range(NODE_OUT.shape[1]):
+            candidate = NODE_OUT[to, k]
+            if candidate < 0:
+                break
+            nid, d = next_lane_given_next_road(LP, LI, RI, road, lane_id, candidate, -1, qx, qy)
+            if d < best:  # min() keeps the first minimum
+                best, next_road, next_id = d, candidate, nid
+        return RI[next_road, R_LANE0 + next_id]
+    nid, _ = next_lane_given_next_road(LP, LI, RI, road, lane_id, next_road, next_id, qx, qy)
+    return RI[next_road, R_LANE0 + nid]
+
+
+@njit(**JIT)
+def neighbour_vehicles(LP, LI, S, I, b, v, lane):
+    """Road.neighbour_vehicles(vehicle, lane_index) -> (front slot, rear slot), -1 for none:
+    the closest vehicles or objects ahead and behind on `lane` (neighbour_vehicles_connected_lanes
+    False: the next and previous lane segments are not searched)."""
+    s, _ = lane_local(LP, LI, lane, S[b, v, X], S[b, v, Y])
+    front, rear = -1, -1
+    s_front, s_rear = 0.0, 0.0
+    for u in range(S.shape[1]):
+        if u == v or not I[b, u, PRESENT]:
+            continue
+        s_u, r_u = lane_local(LP, LI, lane, S[b, u, X], S[b, u, Y])
+        if not lane_on_lane(LP, lane, s_u, r_u, 1.0):
+            continue
+        if s <= s_u and (front < 0 or s_u <= s_front):
+            front, s_front = u, s_u
+        if s_u < s and (rear < 0 or s_u > s_rear):
+            rear, s_rear = u, s_u
+    return front, rear
+
+
+@njit(**JIT)
+def lane_distance_to(LP, LI, S, I, b, v, u):
+    """RoadObject.lane_distance_to(other): along v's current lane."""
+    lane = I[b, v, LANE]
+    s_u, _ = lane_local(LP, LI, lane, S[b, u, X], S[b, u, Y])
+    s_v, _ = lane_local(LP, LI, lane, S[b, v, X], S[b, v, Y])
+    return s_u - s_v
+
+
+# --------------------------------------------------------------------------------------------
+# vehicle/controller.py: ControlledVehicle, MDPVehicle.
+# --------------------------------------------------------------------------------------------
+@njit(**JIT)
+def follow_road(LP, LI, RI, NODE_OUT, S, I, b, v):
+    """ControlledVehicle.follow_road: at the end of the target lane, target the next lane."""
+    target = I[b, v, TARGET_LANE]
+    s, _ = lane_local(LP, LI, target, S[b, v, X], S[b, v, Y])
+    if s > LP[target, L_LENGTH] - VEHICLE_LENGTH / 2:  # AbstractLane.after_end
+        I[b, v, TARGET_LANE] = next_lane(LP, LI, RI, NODE_OUT, I, b, v, target, S[b, v, X], S[b, v, Y])
+
+
+@njit(**JIT)
+def steering_control(LP, LI, S, b, v, target):
+    """ControlledVehicle.steering_control: lateral position -> heading -> steering cascade."""
+    speed, heading = S[b, v, SPEED], S[b, v, HEADING]
+    s, r = lane_local(LP, LI, target, S[b, v, X], S[b, v, Y])
+    future_heading = lane_heading_at(LP, LI, target, s + speed * TAU_PURSUIT)
+    lateral_speed_command = -KP_LATERAL * r
+    heading_command = np.arcsin(clip(lateral_speed_command / not_zero(speed), -1.0, 1.0))
+    heading_ref = future_heading + clip(heading_command, -np.pi / 4, np.pi / 4)
+    heading_rate_command = KP_HEADING * wrap_to_pi(heading_ref - heading)
+    slip_angle = np.arcsin(clip(S[b, v, LENGTH] / 2 / not_zero(speed) * heading_rate_command, -1.0, 1.0))
+    steering = np.arctan(2 * np.tan(slip_angle))
+    return clip(steering, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
+
+
+@njit(**JIT)
+def controlled_act(LP, LI, RI, NODE_OUT, S, I, b, v, action):
+    """ControlledVehicle.act(action) for IDLE / LANE_LEFT / LANE_RIGHT / None (-1)."""
+    follow_road(LP, LI, RI, NODE_OUT, S, I, b, v)
+    if action == LANE_LEFT or action == LANE_RIGHT:
+        target = I[b, v, TARGET_LANE]
+        road = LI[target, LI_ROAD]
+        step = 1 if action == LANE_RIGHT else -1
+        lane_id = min(max(LI[target, LI_ID] + step, 0), RI[road, R_LANES] - 1)
+        candidate = RI[road, R_LANE0 + lane_id]
+        if lane_is_reachable_from(LP, LI, candidate, S[b, v, X], S[b, v, Y]):
+            I[b, v, TARGET_LANE] = candidate
+    steering = steering_control(LP, LI, S, b, v, I[b, v, TARGET_LANE])
+    S[b, v, STEERING] = clip(steering, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
+    S[b, v, ACCELERATION] = KP_A * (S[b, v, TARGET_SPEED] - S[b, v, SPEED])  # speed_control
+
+
+@njit(**JIT)
+def speed_to_index(P, speed):
+    """MDPVehicle.speed_to_index (3 target speeds)."""
+    x = (speed - P[P_TS0]) / (P[P_TS2] - P[P_TS0])
+    return int(clip(round_half_even(x * 2), 0.0, 2.0))
+
+
+@njit(**JIT)
+def cav_act(LP, LI, RI, NODE_OUT, P, S, I, b, v, action):
+    """MDPVehicle.act(meta-action): FASTER/SLOWER move the target speed index from the current
+    speed, everything else is ControlledVehicle.act."""
+    if action == FASTER or action == SLOWER:
+        index = speed_to_index(P, S[b, v, SPEED]) + (1 if action == FASTER else -1)
+        index = min(max(index, 0), 2)
+        I[b, v, SPEED_INDEX] = index
+        S[b, v, TARGET_SPEED] = P[P_TS0 + index]
+        controlled_act(LP, LI, RI, NODE_OUT, S, I, b, v, -1)
+    else:
+        controlled_act(LP, LI, RI, NODE_OUT, S, I, b, v, action)
+
+
+# --------------------------------------------------------------------------------------------
+# vehicle/behavior.py: IDMVehicle (IDM + MOBIL). `me` is the vehicle whose constants are used.
+# --------------------------------------------------------------------------------------------
+@njit(**JIT)
+def desired_gap(P, S, b, ego, front):
+    """IDMVehicle.desired_gap(ego, front, projected=True)."""
+    ab = -P[P_COMFORT_ACC_MAX] * P[P_COMFORT_ACC_MIN]
+    c, s = np.cos(S[b, ego, HEADING]), np.sin(S[b, ego, HEADING])
+    fc, fs = np.cos(S[b, front, HEADING]), np.sin(S[b, front, HEADING])
+    dvx = S[b, ego, SPEED] * c - S[b, front, SPEED] * fc
+    dvy = S[b, ego, SPEED] * s - S[b, front, SPEED] * fs
+    dv = dvx * c + dvy * s
+    speed = S[b, ego, SPEED]
+    return P[P_DISTANCE_WANTED] + speed * P[P_TIME_WANTED] + speed * dv / (2 * np.sqrt(ab))
+
+
+@njit(**JIT)
+def idm_acceleration(LP, LI, P, S, I, b, me, ego, front):
+    """IDMVehicle.acceleration(ego, front) with me's constants (MOBIL asks it about others);
+    0 when there is no ego vehicle or it is an obstacle."""
+    if ego < 0 or I[b, ego, KIND] == OBSTACLE:
+        return 0.0
+    target_speed = S[b, ego, TARGET_SPEED]
+    lane = I[b, ego, LANE]
+    if LI[lane, LI_HAS_LIMIT]:
+        target_speed = clip(target_speed, 0.0, LP[lane, L_SPEED_LIMIT])
+    acceleration = P[P_COMFORT_ACC_MAX] * (
+        1 - np.power(max(S[b, ego, SPEED], 0.0) / abs(not_zero(target_speed)), S[b, me, DELTA]))
+    if front >= 0:
+        d = lane_distance_to(LP, LI, S, I, b, ego, front)
+        acceleration -= P[P_COMFORT_ACC_MAX] * np.power(desired_gap(P, S, b, ego, front) / not_zero(d), 2)
+    return acceleration
+
+
+@njit(**JIT)
+def mobil(LP, LI, P, S, I, b, v, lane):
+    """IDMVehicle.mobil(lane_index): is a change to `lane` safe and worth it?"""
+    new_preceding, new_following = neighbour_vehicles(LP, LI, S, I, b, v, lane)
+    new_following_a = idm_acceleration(LP, LI, P, S, I, b, v, new_following, new_preceding)
+    new_following_pred_a = idm_acceleration(LP, LI, P, S, I, b, v, new_following, v)
+    if new_following_pred_a < -P[P_LANE_CHANGE_MAX_BRAKING]:
+        return False
+    old_preceding, old_following = neighbour_vehicles(LP, LI, S, I, b, v, I[b, v, LANE])
+    self_pred_a = idm_acceleration(LP, LI, P, S, I, b, v, v, new_preceding)
+    if I[b, v, ROUTE_LEN] > 0 and I[b, v, ROUTE + 1] >= 0:  # a route with a lane id at its head
+        target_id = LI[I[b, v, TARGET_LANE], LI_ID]
+        if np.sign(LI[lane, LI_ID] - target_id) != np.sign(I[b, v, ROUTE + 1] - target_id):
+            return False
+        elif self_pred_a < -P[P_LANE_CHANGE_MAX_BRAKING]:
+            return False
+    else:
+        self_a = idm_acceleration(LP, LI, P, S, I, b, v, v, old_preceding)
+        old_following_a = idm_acceleration(LP, LI, P, S, I, b, v, old_following, v)
+        old_following_pred_a = idm_acceleration(LP, LI, P, S, I, b, v, old_following, old_preceding)
+        jerk = self_pred_a - self_a + P[P_POLITENESS] * (
+            new_following_pred_a - new_following_a + old_following_pred_a - old_following_a)
+        if jerk < P[P_LANE_CHANGE_MIN_ACC_GAIN]:
+            return False
+    return True
+
+
+@njit(**JIT)
+def change_lane_policy(LP, LI, RI, P, S, I, b, v):
+    """IDMVehicle.change_lane_policy: abort a change another vehicle is also making into the
+    same gap (reads others' target lanes as already updated in this act loop), else every
+    LANE_CHANGE_DELAY seconds try MOBIL on each side lane (left first)."""
+    lane, target = I[b, v, LANE], I[b, v, TARGET_LANE]
+    if lane != target:
+        if LI[lane, LI_ROAD] == LI[target, LI_ROAD]:
+            for u in range(S.shape[1]):
+                if (u != v and I[b, u, PRESENT] and I[b, u, KIND] != OBSTACLE
+                        and I[b, u, LANE] != target and I[b, u, TARGET_LANE] == target):
+                    d = lane_distance_to(LP, LI, S, I, b, v, u)
+                    d_star = desired_gap(P, S, b, v, u)
+                    if 0 < d < d_star:
+                        I[b, v, TARGET_LANE] = lane
+                        break
+        return
+    if not P[P_LANE_CHANGE_DELAY] < S[b, v, TIMER]:  # utils.do_every
+        return
+    S[b, v, TIMER] = 0.0
+    road, lane_id = LI[lane, LI_ROAD], LI[lane, LI_ID]
+    for side_id in (lane_id - 1, lane_id + 1):  # RoadNetwork.side_lanes
+        if side_id < 0 or side_id >= RI[road, R_LANES]:
+            continue
+        side = RI[road, R_LANE0 + side_id]
+        if not lane_is_reachable_from(LP, LI, side, S[b, v, X], S[b, v, Y]):
+            continue
+        if abs(S[b, v, SPEED]) < 1:
+            continue
+        if mobil(LP, LI, P, S, I, b, v, side):
+            I[b, v, TARGET_LANE] = side
+
+
+@njit(**JIT)
+def idm_act(LP, LI, RI, NODE_OUT, P, S, I, b, v):
+    """IDMVehicle.act: follow the road, MOBIL, steer to the target lane, IDM acceleration against
+    the leader in the current lane (and in the target lane while changing), clipped."""
+    if I[b, v, CRASHED]:
+        return
+    follow_road(LP, LI, RI, NODE_OUT, S, I, b, v)
+    change_lane_policy(LP, LI, RI, P, S, I, b, v)
+    steering = steering_control(LP, LI, S, b, v, I[b, v, TARGET_LANE])
+    S[b, v, STEERING] = clip(steering, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
+    front, _ = neighbour_vehicles(LP, LI, S, I, b, v, I[b, v, LANE])
+    acceleration = idm_acceleration(LP, LI, P, S, I, b, v, v, front)
+    if I[b, v, LANE] != I[b, v, TARGET_LANE]:
+        front, _ = neighbour_vehicles(LP, LI, S, I, b, v, I[b, v, TARGET_LANE])
+        acceleration = min(acceleration, idm_acceleration(LP, LI, P, S, I, b, v, v, front))
+    S[b, v, ACCELERATION] = clip(acceleration, -P[P_ACC_MAX], P[P_ACC_MAX])
+
+
+# --------------------------------------------------------------------------------------------
+# vehicle/kinematics.py and objects.py: the bicycle model and collisions.
+# --------------------------------------------------------------------------------------------
+@njit(**JIT)
+def vehicle_step(LP, LI, S, I, b, v, dt):
+    """Vehicle.step(dt) (IDMVehicle.step adds the lane-change timer): clip_actions, kinematic
+    bicycle model, pending impact, lane re-assignment (on_state_update)."""
+    if I[b, v, KIND] == HDV:
+        S[b, v, TIMER] += dt
+    if I[b, v, CRASHED]:  # clip_actions
+        S[b, v, STEERING] = 0.0
+        S[b, v, ACCELERATION] = -1.0 * S[b, v, SPEED]
+    speed = S[b, v, SPEED]
+    if speed > MAX_SPEED:
+        S[b, v, ACCELERATION] = min(S[b, v, ACCELERATION], 1.0 * (MAX_SPEED - speed))
+    elif speed < MIN_SPEED:
+        S[b, v, ACCELERATION] = max(S[b, v, ACCELERATION], 1.0 * (MIN_SPEED - speed))
+    beta = np.arctan(1 / 2 * np.tan(S[b, v, STEERING]))
+    heading = S[b, v, HEADING]
+    S[b, v, X] += speed * np.cos(heading + beta) * dt
+    S[b, v, Y] += speed * np.sin(heading + beta) * dt
+    if I[b, v, HAS_IMPACT]:
+        S[b, v, X] += S[b, v, IMPACT_X]
+        S[b, v, Y] += S[b, v, IMPACT_Y]
+        I[b, v, CRASHED] = 1
+        I[b, v, HAS_IMPACT] = 0
+    S[b, v, HEADING] = heading + speed * np.sin(beta) / (S[b, v, LENGTH] / 2) * dt
+    S[b, v, SPEED] = speed + S[b, v, ACCELERATION] * dt
+    I[b, v, LANE] = closest_lane(LP, LI, S[b, v, X], S[b, v, Y], S[b, v, HEADING])
+
+
+@njit(**JIT)
+def polygon(S, b, v, out):
+    """RoadObject.polygon(): the 4 corners and the first again, into out (5, 2)."""
+    c, s = np.cos(S[b, v, HEADING]), np.sin(S[b, v, HEADING])
+    hl, hw = S[b, v, LENGTH] / 2, S[b, v, WIDTH] / 2
+    for k, (lx, ly) in enumerate(((-hl, -hw), (-hl, hw), (hl, hw), (hl, -hw), (-hl, -hw))):
+        out[k, 0] = c * lx - s * ly + S[b, v, X]
+        out[k, 1] = s * lx + c * ly + S[b, v, Y]
+
+
+@njit(**JIT)
+def project_polygon(poly, nx, ny):
+    """utils.project_polygon."""
+    lo, hi = np.inf, -np.inf
+    for k in range(poly.shape[0]):
+        p = poly[k, 0] * nx + poly[k, 1] * ny
+        lo, hi = min(lo, p), max(hi, p)
+    return lo, hi
+
+
+@njit(**JIT)
+def are_polygons_intersecting(a, b_poly, dax, day, dbx, dby):
+    """utils.are_polygons_intersecting (separating axes, with displacement) ->
+    (intersecting, will_intersect, translation x, translation y)."""
+    intersecting, will_intersect = True, True
+    min_distance = np.inf
+    axis_x, axis_y = 0.0, 0.0
+    for which in range(2):
+        poly = a if which == 0 else b_poly
+        for e in range(4):
+            nx = -poly[e + 1, 1] + poly[e, 1]
+            ny = poly[e + 1, 0] - poly[e, 0]
+            norm = np.sqrt(nx * nx + ny * ny)
+            nx, ny = nx / norm, ny / norm
+            min_a, max_a = project_polygon(a, nx, ny)
+            min_b, max_b = project_polygon(b_poly, nx, ny)
+            if interval_distance(min_a, max_a, min_b, max_b) > 0:
+                intersecting = False
+            velocity_projection = nx * (dax - dbx) + ny * (day - dby)
+            if velocity_projection < 0:
+                min_a += velocity_projection
+            else:
+                max_a += velocity_projection
+            distance = interval_distance(min_a, max_a, min_b, max_b)
+            if distance > 0:
+                will_intersect = False
+            if not intersecting and not will_intersect:
+                break  # (only the inner loop, as in highway-env)
+            if abs(distance) < min_distance:
+                min_distance = abs(distance)
+                dx = (a[0, 0] + a[1, 0] + a[2, 0] + a[3, 0]) / 4 - (b_poly[0, 0] + b_poly[1, 0] + b_poly[2, 0] + b_poly[3, 0]) / 4
+                dy = (a[0, 1] + a[1, 1] + a[2, 1] + a[3, 1]) / 4 - (b_poly[0, 1] + b_poly[1, 1] + b_poly[2, 1] + b_poly[3, 1]) / 4
+                if dx * nx + dy * ny > 0:
+                    axis_x, axis_y = nx, ny
+                else:
+                    axis_x, axis_y = -nx, -ny
+    if will_intersect:
+        return intersecting, True, min_distance * axis_x, min_distance * axis_y
+    return intersecting, False, 0.0, 0.0
+
+
+@njit(**JIT)
+def handle_collisions(S, I, b, v, u, dt, poly_a, poly_b):
+    """RoadObject.handle_collisions(other, dt) with _is_colliding's circle pre-check: a pending
+    impact (applied on the next frame) and crashed flags."""
+    dx, dy = S[b, u, X] - S[b, v, X], S[b, u, Y] - S[b, v, Y]
+    if np.sqrt(dx * dx + dy * dy) > (S[b, v, DIAGONAL] + S[b, u, DIAGONAL]) / 2 + S[b, v, SPEED] * dt:
+        return
+    polygon(S, b, v, poly_a)
+    polygon(S, b, u, poly_b)
+    sv, su = S[b, v, SPEED], S[b, u, SPEED]  # velocity * dt = speed * direction * dt
+    intersecting, will_intersect, tx, ty = are_polygons_intersecting(
+        poly_a, poly_b, sv * np.cos(S[b, v, HEADING]) * dt, sv * np.sin(S[b, v, HEADING]) * dt,
+        su * np.cos(S[b, u, HEADING]) * dt, su * np.sin(S[b, u, HEADING]) * dt)
+    if will_intersect:
+        if I[b, u, KIND] == OBSTACLE:
+            S[b, v, IMPACT_X], S[b, v, IMPACT_Y] = tx, ty
+            I[b, v, HAS_IMPACT] = 1
+        else:
+            S[b, v, IMPACT_X], S[b, v, IMPACT_Y] = tx / 2, ty / 2
+            S[b, u, IMPACT_X], S[b, u, IMPACT_Y] = -tx / 2, -ty / 2
+            I[b, v, HAS_IMPACT] = 1
+            I[b, u, HAS_IMPACT] = 1
+    if intersecting:
+        I[b, v, CRASHED] = 1
+        I[b, u, CRASHED] = 1
+
+
+# --------------------------------------------------------------------------------------------
+# road/regulation.py: RegulatedRoad (the intersection's priority and yielding rules).
+# --------------------------------------------------------------------------------------------
+@njit(**JIT)
+def route_head_lane(RI, LI, I, b, v, k, current):
+    """NetworkRoad.position_heading_along_route's _get_route_head_with_id: route element k as a
+    lane (a None lane id takes the current lane's id, or 0 if the road has fewer lanes)."""
+    road, lane_id = I[b, v, ROUTE + 2 * k], I[b, v, ROUTE + 2 * k + 1]
+    if lane_id < 0:
+        current_id = LI[current, LI_ID]
+        lane_id = current_id if current_id < RI[LI[current, LI_ROAD], R_LANES] else 0
+    return RI[road, R_LANE0 + lane_id]
+
+
+@njit(**JIT)
+def predict_along_route(LP, LI, RI, S, I, b, v, t):
+    """ControlledVehicle.predict_trajectory_constant_speed at one time t: the position and heading
+    t seconds ahead at constant speed along the route (RoadNetwork.position_heading_along_route);
+    without a route, along the current lane."""
+    current = I[b, v, LANE]
+    s0, _ = lane_local(LP, LI, current, S[b, v, X], S[b, v, Y])
+    longitudinal = s0 + S[b, v, SPEED] * t
+    n = I[b, v, ROUTE_LEN]
+    if n > 0:
+        k = 0
+        lane = route_head_lane(RI, LI, I, b, v, 0, current)
+        while n - k > 1 and longitudinal > LP[lane, L_LENGTH]:
+            longitudinal -= LP[lane, L_LENGTH]
+            k += 1
+            lane = route_head_lane(RI, LI, I, b, v, k, current)
+    else:  # `self.route or [self.lane_index]`
+        lane = current
+    px, py = lane_position(LP, LI, lane, longitudinal, 0.0)
+    return px, py, lane_heading_at(LP, LI, lane, longitudinal)
+
+
+@njit(**JIT)
+def point_in_rotated_rectangle(px, py, cx, cy, length, width, angle):
+    """utils.point_in_rotated_rectangle (it rotates by +angle, as highway-env does)."""
+    c, s = np.cos(angle), np.sin(angle)
+    dx, dy = px - cx, py - cy
+    rx, ry = c * dx - s * dy, s * dx + c * dy
+    return -length / 2 <= rx <= length / 2 and -width / 2 <= ry <= width / 2
+
+
+@njit(**JIT)
+def has_corner_inside(c1x, c1y, l1, w1, a1, c2x, c2y, l2, w2, a2):
+    """utils.has_corner_inside: a corner, the centre or an edge midpoint of rect 1 inside rect 2."""
+    c, s = np.cos(a1), np.sin(a1)
+    hl, hw = l1 / 2, w1 / 2
+    points = ((-hl, -hw), (-hl, hw), (hl, hw), (hl, -hw), (0.0, 0.0), (-hl, 0.0), (hl, 0.0), (0.0, -hw), (0.0, hw))
+    for lx, ly in points:
+        px, py = c * lx - s * ly + c1x, s * lx + c * ly + c1y
+        if point_in_rotated_rectangle(px, py, c2x, c2y, l2, w2, a2):
+            return True
+    return False
+
+
+@njit(**JIT)
+def is_conflict_possible(LP, LI, RI, S, I, b, v, u):
+    """RegulatedRoad.is_conflict_possible (horizon 3 s, step 0.25 s)."""
+    for k in range(1, 12):
+        t = 0.25 * k
+        x1, y1, h1 = predict_along_route(LP, LI, RI, S, I, b, v, t)
+        x2, y2, h2 = predict_along_route(LP, LI, RI, S, I, b, u, t)
+        if np.sqrt((x2 - x1) ** 2 + (y2 - y1) ** 2) > S[b, v, LENGTH]:
+            continue
+        l1, w1 = 1.5 * S[b, v, LENGTH], 0.9 * S[b, v, WIDTH]
+        l2, w2 = 1.5 * S[b, u, LENGTH], 0.9 * S[b, u, WIDTH]
+        if (has_corner_inside(x1, y1, l1, w1, h1, x2, y2, l2, w2, h2)
+                or has_corner_inside(x2, y2, l2, w2, h2, x1, y1, l1, w1, h1)):
+            return True
+    return False
+
+
+@njit(**JIT)
+def front_distance_to(S, b, v, u):
+    """RoadObject.front_distance_to(other)."""
+    return (np.cos(S[b, v, HEADING]) * (S[b, u, X] - S[b, v, X])
+            + np.sin(S[b, v, HEADING]) * (S[b, u, Y] - S[b, v, Y]))
+
+
+@njit(**JIT)
+def enforce_road_rules(LP, LI, RI, P, S, I, b):
+    """RegulatedRoad.enforce_road_rules: end finished yields, then for every pair in conflict the
+    vehicle on the lower-priority lane (or the one behind) yields (target speed 0) if it is an
+    HDV (CAVs, MDPVehicles, never yield)."""
+    n = S.shape[1]
+    for v in range(n):
+        if I[b, v, PRESENT] and I[b, v, KIND] != OBSTACLE and I[b, v, YIELDING]:
+            if I[b, v, YIELD_TIMER] >= P[P_YIELD_LIMIT]:
+                S[b, v, TARGET_SPEED] = LP[I[b, v, LANE], L_SPEED_LIMIT]
+                I[b, v, YIELDING] = 0
+            else:
+                I[b, v, YIELD_TIMER] += 1
+    for v in range(n - 1):
+        if not I[b, v, PRESENT] or I[b, v, KIND] == OBSTACLE:
+            continue
+        for u in range(v + 1, n):
+            if not I[b, u, PRESENT] or I[b, u, KIND] == OBSTACLE:
+                continue
+            if is_conflict_possible(LP, LI, RI, S, I, b, v, u):
+                pv, pu = LP[I[b, v, LANE], L_PRIORITY], LP[I[b, u, LANE], L_PRIORITY]  # respect_priorities
+                if pv > pu:
+                    yielding = u
+                elif pv < pu:
+                    yielding = v
+                else:
+                    yielding = v if front_distance_to(S, b, v, u) > front_distance_to(S, b, u, v) else u
+                if I[b, yielding, KIND] == HDV:
+                    S[b, yielding, TARGET_SPEED] = 0.0
+                    I[b, yielding, YIELDING] = 1
+                    I[b, yielding, YIELD_TIMER] = 0
+
+
+# --------------------------------------------------------------------------------------------
+# envs/common/abstract.py AbstractEnv._simulate: the frames of one policy step.
+# --------------------------------------------------------------------------------------------
+@njit(**JIT)
+def simulate(LP, LI, RI, NODE_OUT, P, S, I, road_steps, actions, cav_slot, running):
+    """AbstractEnv._simulate for every env b with running[b]: per frame, the CAVs' meta-actions
+    (first frame only, MultiAgentAction.act in CAV order), Road.act (every vehicle decides, in
+    road order), Road.step (RegulatedRoad's rules every P_REGULATION_EVERY frames, Vehicle.step,
+    then the pairwise collision checks in road order, vehicles before objects)."""
+    n_envs, n_slots = S.shape[0], S.shape[1]
+    frames, dt = int(P[P_FRAMES]), P[P_DT]
+    poly_a, poly_b = np.empty((5, 2)), np.empty((5, 2))
+    for b in range(n_envs):
+        if not running[b]:
+            continue
+        for frame in range(frames):
+            if frame == 0:
+                for k in range(cav_slot.shape[1]):
+                    v = cav_slot[b, k]
+                    if I[b, v, PRESENT]:
+                        cav_act(LP, LI, RI, NODE_OUT, P, S, I, b, v, actions[b, k])
+            for v in range(n_slots):  # Road.act
+                if not I[b, v, PRESENT] or I[b, v, KIND] == OBSTACLE:
+                    continue
+                if I[b, v, KIND] == CAV:
+                    cav_act(LP, LI, RI, NODE_OUT, P, S, I, b, v, -1)
+                else:
+                    idm_act(LP, LI, RI, NODE_OUT, P, S, I, b, v)
+            if P[P_REGULATED]:  # RegulatedRoad.step
+                road_steps[b] += 1
+                if road_steps[b] % int(P[P_REGULATION_EVERY]) == 0:
+                    enforce_road_rules(LP, LI, RI, P, S, I, b)
+            for v in range(n_slots):  # Road.step
+                if I[b, v, PRESENT] and I[b, v, KIND] != OBSTACLE:
+                    vehicle_step(LP, LI, S, I, b, v, dt)
+            for v in range(n_slots):
+                if not I[b, v, PRESENT] or I[b, v, KIND] == OBSTACLE:
+                    continue
+                for u in range(v + 1, n_slots):
+                    if I[b, u, PRESENT]:
+                        handle_collisions(S, I, b, v, u, dt, poly_a, poly_b)
+
+
+# --------------------------------------------------------------------------------------------
+# env.py: LiDAR, observations, rewards, arrival, episode end.
+# --------------------------------------------------------------------------------------------
+@njit(**JIT)
+def lidar(S, I, b, observer, ego_frame, out):
+    """env.lidar_scan for one observer (all present solid obstacles but itself), into out (C, 2):
+    [distance, relative speed along the ray], unnormalised. ego_frame: rays from the observer's
+    heading, whole angular sector of each obstacle (env.py's "ego"); else highway-env's world
+    frame and LidarObservation's sector quirk ("world")."""
+    cells, max_range = out.shape[0], LIDAR_RANGE
+    angle = 2 * np.pi / cells
+    heading = S[b, observer, HEADING]
+    if ego_frame:
+        ox, oy = 0.0, 0.0
+        c, s = np.cos(-heading), np.sin(-heading)
+    else:
+        ox, oy = S[b, observer, X], S[b, observer, Y]
+        c, s = 1.0, 0.0
+    speed = S[b, observer, SPEED]
+    wvx, wvy = speed * np.cos(heading), speed * np.sin(heading)
+    ovx, ovy = c * wvx - s * wvy, s * wvx + c * wvy
+    best = np.full(cells, np.inf)
+    best_speed = np.zeros(cells)
+    corner_x, corner_y, corner_angle = np.empty(4), np.empty(4), np.empty(4)
+    for u in range(S.shape[1]):
+        if u == observer or not I[b, u, PRESENT]:
+            continue
+        dx, dy = S[b, u, X] - S[b, observer, X], S[b, u, Y] - S[b, observer, Y]
+        if ego_frame:  # env._ego_frame
+            px, py = c * dx - s * dy, s * dx + c * dy
+            obstacle_heading = S[b, u, HEADING] - heading
+        else:
+            px, py = S[b, u, X], S[b, u, Y]
+            obstacle_heading = S[b, u, HEADING]
+        uspeed = S[b, u, SPEED]
+        wx, wy = uspeed * np.cos(S[b, u, HEADING]), uspeed * np.sin(S[b, u, HEADING])
+        rvx, rvy = c * wx - s * wy - ovx, s * wx + c * wy - ovy  # relative velocity
+        offx, offy = px - ox, py - oy
+        center_distance = np.sqrt(offx * offx + offy * offy)
+        if center_distance > max_range:
+            continue
+        center_angle = np.arctan2(offy, offx) + angle / 2
+        center_index = int(np.floor(center_angle / angle)) % cells
+        half_l, half_w = S[b, u, LENGTH] / 2, S[b, u, WIDTH] / 2
+        hc, hs = np.cos(obstacle_heading), np.sin(obstacle_heading)
+        for k, (lx, ly) in enumerate(((-half_l, -half_w), (-half_l, half_w), (half_l, half_w), (half_l, -half_w))):
+            corner_x[k] = hc * lx + -hs * ly + px
+            corner_y[k] = hs * lx + hc * ly + py
+            corner_angle[k] = np.arctan2(corner_y[k] - oy, corner_x[k] - ox) + angle / 2
+        if ego_frame:
+            lo_spread, hi_spread = np.inf, -np.inf
+            for k in range(4):
+                spread = wrap_to_pi(corner_angle[k] - center_angle)
+                lo_spread, hi_spread = min(lo_spread, spread), max(hi_spread, spread)
+            start = int(np.floor((center_angle + lo_spread) / angle)) % cells
+            end = int(np.floor((center_angle + hi_spread) / angle)) % cells
+        else:
+            min_angle, max_angle = corner_angle.min(), corner_angle.max()
+            if min_angle < -np.pi / 2 and max_angle > np.pi / 2:
+                min_angle, max_angle = max_angle, min_angle + 2 * np.pi
+            start = int(np.floor(min_angle / angle)) % cells
+            end = int(np.floor(max_angle / angle)) % cells
+        # utils.distance_to_rect for each ray of the sector
+        ux, uy = corner_x[1] - corner_x[0], corner_y[1] - corner_y[0]
+        norm = np.sqrt(ux * ux + uy * uy)
+        ux, uy = ux / norm, uy / norm
+        vx, vy = corner_x[3] - corner_x[0], corner_y[3] - corner_y[0]
+        norm = np.sqrt(vx * vx + vy * vy)
+        vx, vy = vx / norm, vy / norm
+        arx, ary = corner_x[0] - ox, corner_y[0] - oy  # corners a, b, d relative to the origin
+        brx, bry = corner_x[1] - ox, corner_y[1] - oy
+        drx, dry = corner_x[3] - ox, corner_y[3] - oy
+        for k in range(cells):
+            if ego_frame:
+                covered = (k - start) % cells <= (end - start) % cells
+            elif start < end:
+                covered = start <= k <= end
+            else:
+                covered = k >= start or k <= end
+            candidate = np.inf
+            if covered:
+                qx = ox + max_range * np.cos(k * angle) - ox
+                qy = oy + max_range * np.sin(k * angle) - oy
+                rqu = qx * ux + qy * uy
+                rqv = qx * vx + qy * vy
+                i1a = (arx * ux + ary * uy) / rqu
+                i1b = (brx * ux + bry * uy) / rqu
+                i2a = (arx * vx + ary * vy) / rqv
+                i2b = (drx * vx + dry * vy) / rqv
+                lo1, hi1 = (i1a, i1b) if rqu >= 0 else (i1b, i1a)
+                lo2, hi2 = (i2a, i2b) if rqv >= 0 else (i2b, i2a)
+                if (interval_distance(lo1, hi1, lo2, hi2) <= 0 and interval_distance(0.0, 1.0, lo1, hi1) <= 0
+                        and interval_distance(0.0, 1.0, lo2, hi2) <= 0):
+                    entry = lo2 if lo2 > lo1 else lo1
+                    candidate = entry * np.sqrt(qx * qx + qy * qy)
+            if k == center_index:
+                candidate = min(candidate, center_distance - S[b, u, WIDTH] / 2)
+            if candidate <= max_range and candidate <= best[k]:  # ties: the later obstacle wins
+                best[k] = candidate
+                best_speed[k] = rvx * np.cos(k * angle) + rvy * np.sin(k * angle)
+    for k in range(cells):
+        if np.isfinite(best[k]):
+            out[k, 0], out[k, 1] = best[k], best_speed[k]
+        else:
+            out[k, 0], out[k, 1] = max_range, max_range
+
+
+# Scenario scalars Q[:] (float), set once per engine.
+(Q_CODE, Q_SPEED_HI, Q_LANES, Q_EXIT_DISTANCE, Q_MERGE_X, Q_MERGE_ROAD, Q_MERGE_LANE, Q_W_SPEED,
+ Q_W_COL, Q_W_ARR, Q_W_MERGE, Q_R_LO, Q_R_HI, Q_S_LO, Q_S_HI, Q_V2, Q_MAX_STEPS, Q_EGO,
+ Q_COMM_RANGE) = range(19)
+N_Q = 19
+
+
+@njit(**JIT)
+def lmap(v, x0, x1, y0, y1):
+    """utils.lmap(v, [x0, x1], [y0, y1])."""
+    return y0 + (v - x0) * (y1 - y0) / (x1 - x0)
+
+
+@njit(**JIT)
+def remaining_distance(LP, LI, Q, S, I, b, slot, dest_x, exit_road, target_x, target_y):
+    """env.py _remaining(i): [m] to the destination (highway: x, merge: the arrival line,
+    intersection: straight line to the arrival point, 0 once past it on the planned exit)."""
+    code = int(Q[Q_CODE])
+    if code == 0:
+        return max(dest_x - S[b, slot, X], 0.0)
+    if code == 2:
+        return max(Q[Q_MERGE_X] - S[b, slot, X], 0.0)
+    lane = I[b, slot, LANE]
+    distance = np.sqrt((S[b, slot, X] - target_x) ** 2 + (S[b, slot, Y] - target_y) ** 2)
+    if LI[lane, LI_ROAD] == exit_road:
+        progress, _ = lane_local(LP, LI, lane, S[b, slot, X], S[b, slot, Y])
+        if progress >= Q[Q_EXIT_DISTANCE]:
+            return 0.0
+    return distance
+
+
+@njit(**JIT)
+def has_arrived(LP, LI, Q, S, I, b, slot, dest_x, exit_road):
+    """env.py _arrived(i) for each scenario."""
+    code = int(Q[Q_CODE])
+    lane = I[b, slot, LANE]
+    if code == 0:
+        return max(dest_x - S[b, slot, X], 0.0) <= 0.0
+    if code == 2:
+        return LI[lane, LI_ROAD] == int(Q[Q_MERGE_ROAD]) and S[b, slot, X] >= Q[Q_MERGE_X]
+    if LI[lane, LI_ROAD] != exit_road:
+        return False
+    progress, _ = lane_local(LP, LI, lane, S[b, slot, X], S[b, slot, Y])
+    return progress >= Q[Q_EXIT_DISTANCE]
+
+
+@njit(**JIT)
+def merge_cost(Q, S, I, b):
+    """highway-env MergeEnv's merging_speed_reward term (env.py _merge_cost): sum over the
+    vehicles on the merge lane of (target_speed - speed) / target_speed."""
+    total = 0.0
+    for u in range(S.shape[1]):
+        if I[b, u, PRESENT] and I[b, u, KIND] != OBSTACLE and I[b, u, LANE] == int(Q[Q_MERGE_LANE]):
+            total += (S[b, u, TARGET_SPEED] - S[b, u, SPEED]) / S[b, u, TARGET_SPEED]
+    return total
+
+
+@njit(**JIT)
+def arrived_reward(Q):
+    """env.py arrived_reward(): the normalised max(w_arr, w_speed)."""
+    top = max(Q[Q_W_ARR], Q[Q_W_SPEED])
+    code = int(Q[Q_CODE])
+    if code == 0:
+        return lmap(top, Q[Q_W_COL], Q[Q_W_SPEED], 0.0, 1.0)
+    if code == 2:
+        return lmap(top, Q[Q_W_COL] + Q[Q_W_MERGE], max(Q[Q_W_SPEED], Q[Q_W_ARR]), 0.0, 1.0)
+    return top
+
+
+@njit(**JIT)
+def step_reward(LP, LI, Q, S, I, b, slot):
+    """env.py _step_reward (v2): the scenario's highway-env reward of one driving CAV."""
+    code = int(Q[Q_CODE])
+    lane = I[b, slot, LANE]
+    s, r = lane_local(LP, LI, lane, S[b, slot, X], S[b, slot, Y])
+    on_road = 1.0 if lane_on_lane(LP, lane, s, r, 0.0) else 0.0
+    crashed = float(I[b, slot, CRASHED])
+    speed = S[b, slot, SPEED]
+    if code == 0:  # HighwayEnv._reward, normalised, times on_road
+        forward = speed * np.cos(S[b, slot, HEADING])
+        scaled = clip(lmap(forward, Q[Q_R_LO], Q[Q_R_HI], 0.0, 1.0), 0.0, 1.0)
+        raw = Q[Q_W_SPEED] * scaled + Q[Q_W_COL] * crashed
+        return lmap(raw, Q[Q_W_COL], Q[Q_W_SPEED], 0.0, 1.0) * on_road
+    if code == 1:  # IntersectionEnv._agent_reward
+        scaled = clip(lmap(speed, Q[Q_R_LO], Q[Q_R_HI], 0.0, 1.0), 0.0, 1.0)
+        return (Q[Q_W_COL] * crashed + Q[Q_W_SPEED] * scaled) * on_road
+    scaled = lmap(speed, Q[Q_R_LO], Q[Q_R_HI], 0.0, 1.0)  # MergeEnv._reward, normalised
+    raw = Q[Q_W_SPEED] * scaled + Q[Q_W_COL] * crashed + Q[Q_W_MERGE] * merge_cost(Q, S, I, b)
+    return lmap(raw, Q[Q_W_COL] + Q[Q_W_MERGE], max(Q[Q_W_SPEED], Q[Q_W_ARR]), 0.0, 1.0)
+
+
+@njit(**JIT)
+def observe(LP, LI, Q, RAMP, S, I, b, k, slot, remaining, start_remaining, turn, obs, scan):
+    """env.py MultiAgentLidarObservation.observe for CAV k: LiDAR / 80, ego features, scenario
+    features, clipped to [-2, 2] (observation_layout)."""
+    lidar(S, I, b, slot, Q[Q_EGO] > 0, scan)
+    cells = scan.shape[0]
+    for c in range(cells):
+        obs[b, k, c] = scan[c, 0] / LIDAR_RANGE
+        obs[b, k, cells + c] = scan[c, 1] / LIDAR_RANGE
+    f = 2 * cells
+    obs[b, k, f] = S[b, slot, SPEED] / Q[Q_SPEED_HI]
+    obs[b, k, f + 1] = np.cos(S[b, slot, HEADING])
+    obs[b, k, f + 2] = np.sin(S[b, slot, HEADING])
+    obs[b, k, f + 3] = remaining / start_remaining
+    code = int(Q[Q_CODE])
+    lane = I[b, slot, LANE]
+    if code == 0:
+        obs[b, k, f + 4] = LI[lane, LI_ID] / max(Q[Q_LANES] - 1, 1.0)
+    elif code == 1:
+        for t in range(3):
+            obs[b, k, f + 4 + t] = 1.0 if turn == t + 1 else 0.0
+    else:
+        obs[b, k, f + 4] = 1.0 if RAMP[lane] else 0.0
+    for c in range(obs.shape[2]):
+        obs[b, k, c] = min(max(obs[b, k, c], -2.0), 2.0)
+
+
+@njit(**JIT)
+def comm_mask(Q, S, b, cav_slot, active, out):
+    """env.py comm_mask: both CAVs active and within comm_range; diagonal False."""
+    n = cav_slot.shape[1]
+    for i in range(n):
+        for j in range(n):
+            vi, vj = cav_slot[b, i], cav_slot[b, j]
+            d = np.sqrt((S[b, vi, X] - S[b, vj, X]) ** 2 + (S[b, vi, Y] - S[b, vj, Y]) ** 2)
+            out[b, i, j] = i != j and d <= Q[Q_COMM_RANGE] and active[b, i] and active[b, j]
+
+
+@njit(**JIT)
+def finish_step(LP, LI, RI, Q, RAMP, LEAVING, S, I, running, step_count, cav_slot, active, arrived,
+                dest_x, exit_road, target_x, target_y, start_remaining, turn,
+                obs, rewards, acting, crashed_now, arrived_now, terminated, truncated, comm):
+    """What env.py does after the frames of a step, for every env b with running[b]:
+    _MultiAgentDriving._simulate (crashes, arrivals, arrived CAVs leave the road), observe,
+    _reward (v2 or v1), _is_terminated / _is_truncated, IntersectionEnv._clear_vehicles, then
+    CAVParallelEnv.step's active mask and comm_mask."""
+    n_envs, n = cav_slot.shape
+    scan = np.empty((LIDAR_RAYS, 2))
+    code = int(Q[Q_CODE])
+    for b in range(n_envs):
+        if not running[b]:
+            continue
+        step_count[b] += 1
+        for k in range(n):
+            slot = cav_slot[b, k]
+            acting[b, k] = active[b, k]
+            crashed_now[b, k] = I[b, slot, CRASHED] == 1 and active[b, k]
+            arrived_now[b, k] = (active[b, k] and not crashed_now[b, k]
+                                 and has_arrived(LP, LI, Q, S, I, b, slot, dest_x[b, k], exit_road[b, k]))
+        for k in range(n):
+            if arrived_now[b, k]:
+                I[b, cav_slot[b, k], PRESENT] = 0
+            arrived[b, k] = arrived[b, k] or arrived_now[b, k]
+        for k in range(n):  # observations of the CAVs that acted (their last one if they arrived)
+            if acting[b, k]:
+                slot = cav_slot[b, k]
+                remaining = remaining_distance(LP, LI, Q, S, I, b, slot, dest_x[b, k], exit_road[b, k],
+                                               target_x[b, k], target_y[b, k])
+                observe(LP, LI, Q, RAMP, S, I, b, k, slot, remaining, start_remaining[b, k], turn[b, k], obs, scan)
+            else:
+                obs[b, k, :] = 0.0
+        any_crash, all_done = False, True
+        for k in range(n):
+            slot = cav_slot[b, k]
+            if Q[Q_V2] > 0:
+                rewards[b, k] = arrived_reward(Q) if arrived[b, k] else step_reward(LP, LI, Q, S, I, b, slot)
+            elif acting[b, k]:  # v1: env.py _raw_weighted_rewards
+                r_speed = clip((S[b, slot, SPEED] - Q[Q_S_LO]) / (Q[Q_S_HI] - Q[Q_S_LO]), 0.0, 1.0)
+                r_merge = merge_cost(Q, S, I, b) if Q[Q_W_MERGE] != 0 else 0.0
+                rewards[b, k] = (Q[Q_W_SPEED] * r_speed + Q[Q_W_COL] * crashed_now[b, k]
+                                 + Q[Q_W_ARR] * arrived_now[b, k] + Q[Q_W_MERGE] * r_merge)
+            else:
+                rewards[b, k] = 0.0
+            any_crash = any_crash or crashed_now[b, k]
+            all_done = all_done and (arrived[b, k] or not active[b, k])
+        terminated[b] = any_crash or all_done
+        truncated[b] = step_count[b] >= Q[Q_MAX_STEPS]
+        if code == 1:  # IntersectionEnv._clear_vehicles: HDVs near the end of an exit lane
+            for u in range(S.shape[1]):
+                if not I[b, u, PRESENT] or I[b, u, KIND] != HDV:
+                    continue
+                lane = I[b, u, LANE]
+                s, _ = lane_local(LP, LI, lane, S[b, u, X], S[b, u, Y])
+                leaving = LEAVING[LI[lane, LI_ROAD]] and s >= LP[lane, L_LENGTH] - 4 * S[b, u, LENGTH]
+                if leaving or I[b, u, ROUTE_LEN] < 0:
+                    I[b, u, PRESENT] = 0
+        for k in range(n):
+            active[b, k] = active[b, k] and not arrived_now[b, k]
+        comm_mask(Q, S, b, cav_slot, active, comm)
+
+
+# --------------------------------------------------------------------------------------------
+# Python side: tables from env.py's road, the reset, state copies, and the batched env.
+# --------------------------------------------------------------------------------------------
+def _network_tables(network, objects_road):
+    """Flat lane/road/node tables of a highway-env RoadNetwork, lanes in graph order (the order
+    get_closest_lane_index scans, so ties resolve the same way)."""
+    lanes, lane_ids, roads = [], {}, {}
+    for _from, to_dict in network.graph.items():
+        for _to, lane_list in to_dict.items():
+            roads[(_from, _to)] = len(roads)
+            for _id, lane in enumerate(lane_list):
+                lane_ids[(_from, _to, _id)] = len(lanes)
+                lanes.append((_from, _to, _id, lane))
+    nodes = sorted({n for key in roads for n in key})
+    node_index = {n: i for i, n in enumerate(nodes)}
+    LP = np.zeros((len(lanes), N_LP))
+    LI = np.zeros((len(lanes), 5), dtype=np.int64)
+    for l, (_from, _to, _id, lane) in enumerate(lanes):
+        if type(lane) not in (StraightLane, SineLane, CircularLane):
+            raise ValueError(f"engine: unsupported lane type {type(lane).__name__}")
+        LI[l, LI_ROAD], LI[l, LI_ID] = roads[(_from, _to)], _id
+        LI[l, LI_FORBIDDEN] = bool(getattr(lane, "forbidden", False))
+        LI[l, LI_HAS_LIMIT] = lane.speed_limit is not None
+        LP[l, L_SPEED_LIMIT] = lane.speed_limit if lane.speed_limit is not None else np.nan
+        LP[l, L_PRIORITY] = lane.priority
+        LP[l, L_LENGTH], LP[l, L_WIDTH] = lane.length, lane.width
+        if isinstance(lane, CircularLane):
+            LI[l, LI_KIND] = CIRCULAR
+            LP[l, [L_CX, L_CY]] = lane.center
+            LP[l, L_RADIUS], LP[l, L_START_PHASE], LP[l, L_TURN] = lane.radius, lane.start_phase, lane.direction
+        else:
+            LI[l, LI_KIND] = SINE if isinstance(lane, SineLane) else STRAIGHT
+            LP[l, [L_SX, L_SY]] = lane.start
+            LP[l, [L_DX, L_DY]] = lane.direction
+            LP[l, [L_LX, L_LY]] = lane.direction_lateral
+            LP[l, L_HEADING] = lane.heading
+            if isinstance(lane, SineLane):
+                LP[l, L_AMPLITUDE], LP[l, L_PULSATION], LP[l, L_PHASE] = lane.amplitude, lane.pulsation, lane.phase
+    max_lanes = max(len(ls) for td in network.graph.values() for ls in td.values())
+    RI = np.full((len(roads), R_LANE0 + max_lanes), -1, dtype=np.int64)
+    for (_from, _to), r in roads.items():
+        RI[r, R_FROM], RI[r, R_TO] = node_index[_from], node_index[_to]
+        RI[r, R_LANES] = len(network.graph[_from][_to])
+        for _id in range(RI[r, R_LANES]):
+            RI[r, R_LANE0 + _id] = lane_ids[(_from, _to, _id)]
+    max_out = max(len(td) for td in network.graph.values())
+    NODE_OUT = np.full((len(nodes), max_out), -1, dtype=np.int64)  # row of -1: a dead end
+    for _from, to_dict in network.graph.items():
+        for k, _to in enumerate(to_dict):
+            NODE_OUT[node_index[_from], k] = roads[(_from, _to)]
+    return LP, LI, RI, NODE_OUT, lane_ids, roads
+
+
+@dataclass
+class StepResult:
+    """What `BatchedScenario.step` returns (B envs, N CAVs, O observation entries).
+
+    obs (B,N,O) float32       next observations; for envs that finished, the new episode's first
+    final_obs (B,N,O)         the observations the step produced (before any automatic reset)
+    rewards (B,N)             every CAV's reward (env.py's agent_rewards, arrived CAVs included)
+    team_reward (B,)          mean of rewards over the N CAVs
+    acting (B,N) bool         CAVs that acted in this step (env.py's agents before the step)
+    crashed, arrived (B,N)    crashed / arrived in this step
+    terminated, truncated, done (B,)   env.py's episode end (done = either)
+    tail_steps (B,), tail_reward       steps an all-arrived episode skipped, each worth tail_reward
+    active (B,N), comm_mask (B,N,N)    for the next observations
+    episodes                  [(env index, env.py episode_metrics dict)] of the episodes that ended
+    """
+
+    obs: np.ndarray
+    final_obs: np.ndarray
+    rewards: np.ndarray
+    team_reward: np.ndarray
+    acting: np.ndarray
+    crashed: np.ndarray
+    arrived: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    done: np.ndarray
+    tail_steps: np.ndarray
+    tail_reward: float
+    active: np.ndarray
+    comm_mask: np.ndarray
+    episodes: list = field(default_factory=list)
+
+
+class BatchedScenario:
+    """B copies of one env.py scenario (same overrides as make_env), stepped together.
+
+    Actions are (B, N) integers 0..4; rows of CAVs that are not active are ignored (env.py
+    makes them IDLE). Finished envs reset at once with the next episode seed: episode k (counted
+    over all envs in the order they start) uses `episode_seed(k)`, by default
+    SeedSequence([seed, k]); `reset(seeds=...)` sets the first ones explicitly.
+    """
+
+    def __init__(self, scenario: str, n_envs: int, seed: int | None = 0, episode_seed=None, **overrides):
+        if not isinstance(n_envs, (int, np.integer)) or isinstance(n_envs, bool) or n_envs < 1:
+            raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
+        if "render_mode" in overrides or "seed" in overrides:
+            raise ValueError("the engine does not render and takes its seed as `seed`; use env.make_env for rendering")
+        template = reference.make_env(scenario, **overrides)  # validates scenario and overrides
+        template.reset(seed=0)
+        self.template = template
+        core = template.core
+        self.scenario, self.n_envs = scenario, int(n_envs)
+        self.config = dict(core.config)
+        self.n_agents = self.config["n_cavs"]
+        self.n_hdvs = self.config["n_hdvs"]
+        self.obs_dim = len(reference.observation_layout(scenario))
+        self.LP, self.LI, self.RI, self.NODE_OUT, self.lane_ids, self.roads = _network_tables(core.road.network, core.road)
+        self.objects = [o for o in core.road.objects]
+        self.n_slots = self.n_agents + self.n_hdvs + len(self.objects)
+        self.seed = seed
+        self.episode_seed = episode_seed or (lambda k: int(np.random.SeedSequence([0 if seed is None else seed, k]).generate_state(1)[0]))
+        self._episodes_started = 0
+        self._build_parameters(core)
+        B, N, V = self.n_envs, self.n_agents, self.n_slots
+        self.S = np.zeros((B, V, N_FLOAT))
+        self.I = np.zeros((B, V, N_INT), dtype=np.int64)
+        self.road_steps = np.zeros(B, dtype=np.int64)
+        self.step_count = np.zeros(B, dtype=np.int64)
+        self.cav_slot = np.zeros((B, N), dtype=np.int64)
+        self.active = np.zeros((B, N), dtype=np.bool_)
+        self.arrived = np.zeros((B, N), dtype=np.bool_)
+        self.dest_x = np.zeros((B, N))
+        self.exit_road = np.full((B, N), -1, dtype=np.int64)
+        self.target_x, self.target_y = np.zeros((B, N)), np.zeros((B, N))
+        self.start_remaining = np.ones((B, N))
+        self.turn = np.zeros((B, N), dtype=np.int64)
+        self.entry, self.exit = np.zeros((B, N), dtype=np.int64), np.zeros((B, N), dtype=np.int64)
+        self.returns = np.zeros((B, N))
+        self.team_return = np.zeros(B)
+        self.obs = np.zeros((B, N, self.obs_dim), dtype=np.float32)
+        self.comm = np.zeros((B, N, N), dtype=np.bool_)
+
+    # ---- set-up ---------------------------------------------------------------------------
+    def _build_parameters(self, core) -> None:
+        cfg = self.config
+        hdv = reference.IntersectionHDV if self.scenario == "intersection" else IDMVehicle
+        self.hdv_class = hdv
+        P = np.zeros(N_P)
+        P[P_DT] = 1 / cfg["simulation_frequency"]
+        P[P_FRAMES] = int(cfg["simulation_frequency"] // cfg["policy_frequency"])
+        P[P_ACC_MAX], P[P_COMFORT_ACC_MAX], P[P_COMFORT_ACC_MIN] = hdv.ACC_MAX, hdv.COMFORT_ACC_MAX, hdv.COMFORT_ACC_MIN
+        P[P_DISTANCE_WANTED], P[P_TIME_WANTED], P[P_POLITENESS] = hdv.DISTANCE_WANTED, hdv.TIME_WANTED, hdv.POLITENESS
+        P[P_LANE_CHANGE_MIN_ACC_GAIN] = hdv.LANE_CHANGE_MIN_ACC_GAIN
+        P[P_LANE_CHANGE_MAX_BRAKING] = hdv.LANE_CHANGE_MAX_BRAKING_IMPOSED
+        P[P_LANE_CHANGE_DELAY] = hdv.LANE_CHANGE_DELAY
+        self.target_speeds = np.linspace(*cfg["speed_range"], 3)
+        P[P_TS0:P_TS2 + 1] = self.target_speeds
+        if isinstance(core.road, RegulatedRoad):
+            P[P_REGULATED] = 1
+            P[P_REGULATION_EVERY] = int(1 / P[P_DT] / RegulatedRoad.REGULATION_FREQUENCY)
+            P[P_YIELD_LIMIT] = RegulatedRoad.YIELD_DURATION * RegulatedRoad.REGULATION_FREQUENCY
+        self.P = P
+        Q = np.zeros(N_Q)
+        Q[Q_CODE] = SCENARIO_CODE[self.scenario]
+        Q[Q_S_LO], Q[Q_S_HI] = cfg["speed_range"]
+        Q[Q_SPEED_HI] = cfg["speed_range"][1]
+        Q[Q_LANES] = cfg.get("lanes_count", 1)
+        Q[Q_W_SPEED], Q[Q_W_COL], Q[Q_W_ARR], Q[Q_W_MERGE] = cfg["reward_weights"]
+        Q[Q_R_LO], Q[Q_R_HI] = cfg["reward_speed_range"]
+        Q[Q_V2] = cfg["version"] != "v1"
+        Q[Q_MAX_STEPS] = cfg["max_steps"]
+        Q[Q_EGO] = cfg["lidar_frame"] == "ego"
+        Q[Q_COMM_RANGE] = cfg["comm_range"]
+        if self.scenario == "intersection":
+            Q[Q_EXIT_DISTANCE] = core.exit_distance
+        if self.scenario == "merge":
+            Q[Q_MERGE_X] = reference.MERGE_ARRIVAL_X
+            Q[Q_MERGE_ROAD] = self.roads[("c", "d")]
+            Q[Q_MERGE_LANE] = self.lane_ids[("b", "c", 2)]
+        self.Q = Q
+        ramp = {("j", "k"), ("k", "b")}
+        self.RAMP = np.array([k[:2] in ramp or k == ("b", "c", 2) for k in self.lane_ids], dtype=np.bool_)
+        self.LEAVING = np.array(["il" in f and "o" in t for (f, t) in self.roads], dtype=np.bool_)
+
+    # ---- vehicles -------------------------------------------------------------------------
+    def _clear(self, b: int) -> None:
+        self.S[b], self.I[b] = 0.0, 0
+        self.I[b, :, ROUTE_LEN] = -1
+        self._next_slot = 0
+        for j, o in enumerate(self.objects):  # the road's objects, after every vehicle slot
+            v = self.n_agents + self.n_hdvs + j
+            self.S[b, v, [X, Y]] = o.position
+            self.S[b, v, HEADING], self.S[b, v, SPEED] = o.heading, o.speed
+            self.S[b, v, LENGTH], self.S[b, v, WIDTH], self.S[b, v, DIAGONAL] = o.LENGTH, o.WIDTH, o.diagonal
+            self.I[b, v, PRESENT], self.I[b, v, KIND] = 1, OBSTACLE
+            self.I[b, v, LANE] = self.lane_ids[o.lane_index]
+        self.road_steps[b] = self.step_count[b] = 0
+
+    def _add_vehicle(self, b: int, kind: int, lane: int, longitudinal: float, speed: float) -> int:
+        """A vehicle on a lane (RoadObject.make_on_lane / the CAV constructor): position and heading
+        from the lane, lane index = the closest lane (RoadObject.__init__)."""
+        v = self._next_slot
+        self._next_slot += 1
+        x, y = lane_position(self.LP, self.LI, lane, longitudinal, 0.0)
+        heading = lane_heading_at(self.LP, self.LI, lane, longitudinal)
+        S, I = self.S[b, v], self.I[b, v]
+        S[X], S[Y], S[HEADING], S[SPEED] = x, y, heading, speed
+        S[LENGTH], S[WIDTH] = Vehicle.LENGTH, Vehicle.WIDTH
+        S[DIAGONAL] = np.sqrt(Vehicle.LENGTH ** 2 + Vehicle.WIDTH ** 2)
+        I[PRESENT], I[KIND] = 1, kind
+        I[LANE] = I[TARGET_LANE] = closest_lane(self.LP, self.LI, x, y, heading)
+        S[TARGET_SPEED] = speed
+        return v
+
+    def _add_cav(self, b: int, k: int, lane: int, longitudinal: float, speed: float) -> int:
+        """MDPVehicle(road, position, heading, speed): target speed snapped to the nearest target speed."""
+        v = self._add_vehicle(b, CAV, lane, longitudinal, speed)
+        index = speed_to_index(self.P, speed)
+        self.I[b, v, SPEED_INDEX] = index
+        self.S[b, v, TARGET_SPEED] = self.target_speeds[index]
+        self.cav_slot[b, k] = v
+        return v
+
+    def _add_hdv(self, b: int, lane: int, longitudinal: float, speed: float, rng) -> int:
+        """IDMVehicle.make_on_lane + randomize_behavior (DELTA drawn from the env's generator)."""
+        v = self._add_vehicle(b, HDV, lane, longitudinal, speed)
+        self.S[b, v, TIMER] = (np.sum(self.S[b, v, [X, Y]]) * np.pi) % self.hdv_class.LANE_CHANGE_DELAY
+        self.S[b, v, DELTA] = rng.uniform(low=self.hdv_class.DELTA_RANGE[0], high=self.hdv_class.DELTA_RANGE[1])
+        return v
+
+    def _plan_route(self, b: int, v: int, destination: str) -> None:
+        """ControlledVehicle.plan_route_to(destination), on the scenario's network."""
+        network = self.template.core.road.network
+        lane_key = next(k for k, i in self.lane_ids.items() if i == self.I[b, v, LANE])
+        path = network.shortest_path(lane_key[1], destination)
+        route = [(self.roads[lane_key[:2]], lane_key[2])]
+        route += [(self.roads[(path[i], path[i + 1])], -1) for i in range(len(path) - 1)]
+        self._write_route(b, v, route)
+
+    def _write_route(self, b: int, v: int, route) -> None:
+        if route is None:
+            self.I[b, v, ROUTE_LEN] = -1
+            return
+        if len(route) > MAX_ROUTE:
+            raise ValueError(f"engine: routes longer than {MAX_ROUTE} are not supported")
+        self.I[b, v, ROUTE_LEN] = len(route)
+        for k, (road, lane_id) in enumerate(route):
+            self.I[b, v, ROUTE + 2 * k], self.I[b, v, ROUTE + 2 * k + 1] = road, lane_id
+
+    def _free_slot(self, b: int, rng, lanes: list, low: float, high: float, tries: int = 200):
+        """env.py _free_slot: a random (lane, longitudinal) clear of every vehicle placed so far."""
+        for _ in range(tries):
+            lane = lanes[rng.integers(len(lanes))]
+            x = rng.uniform(low, high)
+            px, py = lane_position(self.LP, self.LI, lane, x, 0.0)
+            ok = True
+            for v in range(self._next_slot):
+                gap = np.linalg.norm(self.S[b, v, [X, Y]] - np.array([px, py]))
+                gap -= reference.MIN_SPAWN_GAP if self.I[b, v, LANE] == lane else 6.0
+                if gap < 0:
+                    ok = False
+                    break
+            if ok:
+                return lane, x
+        raise RuntimeError(f"{self.scenario}: no free spawn slot in [{low}, {high}] m")
+
+    # ---- reset: env.py's _place_vehicles, draw by draw --------------------------------------
+    def _place_highway(self, b: int, rng) -> None:
+        """env.py HighwayScenario._place_vehicles."""
+        cfg = self.config
+        lo, hi = cfg["speed_range"]
+        lanes = [self.lane_ids[("0", "1", i)] for i in range(cfg["lanes_count"])]
+        n_vehicles = cfg["n_cavs"] + cfg["n_hdvs"]
+        span = max(60.0, 30.0 * n_vehicles / len(lanes) * 2)
+        kinds = ["cav"] * cfg["n_cavs"] + ["hdv"] * cfg["n_hdvs"]
+        kinds = [kinds[j] for j in rng.permutation(len(kinds))]
+        arrive = reference.SCENARIOS[self.scenario]["arrival_fraction"] * (lo + hi) / 2 * cfg["max_steps"]
+        k = 0
+        for kind in kinds:
+            lane, x = self._free_slot(b, rng, lanes, 50.0, 50.0 + span)
+            speed = rng.uniform(lo, hi)
+            if kind == "cav":
+                v = self._add_cav(b, k, lane, x, speed)
+                self.dest_x[b, k] = self.S[b, v, X] + arrive
+                k += 1
+            else:  # `self._hdv(...).target_speed = uniform(...)`: the right-hand side is drawn first
+                target_speed = rng.uniform(lo, hi)
+                v = self._add_hdv(b, lane, x, speed, rng)
+                self.S[b, v, TARGET_SPEED] = target_speed
+
+    def _place_intersection(self, b: int, rng) -> None:
+        """env.py IntersectionScenario._place_vehicles (v2 geometry, or v1)."""
+        cfg = self.config
+        lo, hi = cfg["speed_range"]
+        cls = reference.IntersectionScenario
+        v1 = cfg["version"] == "v1"
+        starts = None
+        if not v1:  # the same function env.py uses, on this env's generator
+            shim = type("Shim", (), {k: getattr(cls, k) for k in ("V2_START", "V2_SPACING", "V2_SAME_ROAD_GAP")})()
+            shim.np_random = rng
+            starts = cls._v2_starts(shim, cfg["n_cavs"])
+        for k in range(cfg["n_cavs"]):
+            entry = k % 4
+            offset = rng.integers(1, 4)
+            longitudinal = 60.0 - 15.0 * (k // 4) + rng.uniform(-2.0, 2.0) if v1 else float(starts[k])
+            speed = rng.uniform((lo + hi) / 2, hi)
+            v = self._add_cav(b, k, self.lane_ids[(f"o{entry}", f"ir{entry}", 0)], longitudinal, speed)
+            exit_ = (entry + offset) % 4
+            self._plan_route(b, v, f"o{exit_}")
+            self.entry[b, k], self.exit[b, k] = entry, exit_
+            self.turn[b, k] = (exit_ - entry) % 4
+            self.exit_road[b, k] = self.roads[(f"il{exit_}", f"o{exit_}")]
+            exit_lane = self.lane_ids[(f"il{exit_}", f"o{exit_}", 0)]
+            self.target_x[b, k], self.target_y[b, k] = lane_position(self.LP, self.LI, exit_lane, self.Q[Q_EXIT_DISTANCE], 0.0)
+        entries = [self.lane_ids[(f"o{e}", f"ir{e}", 0)] for e in range(4)]
+        for _ in range(cfg["n_hdvs"]):
+            lane, x = self._free_slot(b, rng, entries, 0.0, 95.0)
+            entry = entries.index(lane)
+            exit_ = (entry + rng.integers(1, 4)) % 4
+            v = self._add_hdv(b, lane, x, rng.uniform((lo + hi) / 2, hi), rng)
+            self._plan_route(b, v, f"o{exit_}")
+
+    # env.py MergeScenario._place_vehicles' CAV slots: ramp, main lane 1, main lane 0, ramp further back
+    MERGE_CAV_SLOTS = [(("j", "k", 0), 90.0, 120.0), (("a", "b", 1), 40.0, 110.0),
+                       (("a", "b", 0), 40.0, 110.0), (("j", "k", 0), 40.0, 75.0)]
+
+    def _place_merge(self, b: int, rng) -> None:
+        """env.py MergeScenario._place_vehicles."""
+        cfg = self.config
+        lo, hi = cfg["speed_range"]
+        for k in range(cfg["n_cavs"]):
+            lane_key, low, high = self.MERGE_CAV_SLOTS[k]
+            lane, x = self._free_slot(b, rng, [self.lane_ids[lane_key]], low, high)
+            self._add_cav(b, k, lane, x, rng.uniform(lo, (lo + hi) / 2))
+        mains = [self.lane_ids[("a", "b", 0)], self.lane_ids[("a", "b", 1)]]
+        for _ in range(cfg["n_hdvs"]):
+            lane, x = self._free_slot(b, rng, mains, 0.0, 130.0)
+            v = self._add_hdv(b, lane, x, rng.uniform(lo, hi), rng)
+            self.S[b, v, TARGET_SPEED] = rng.uniform(lo, hi)
+
+    def _start_episode(self, b: int, seed: int) -> None:
+        """env.py reset(seed) for env b: gymnasium's generator, _place_vehicles, start state."""
+        rng, _ = seeding.np_random(seed)
+        self._clear(b)
+        {0: self._place_highway, 1: self._place_intersection, 2: self._place_merge}[int(self.Q[Q_CODE])](b, rng)
+        self._begin(b)
+
+    def _begin(self, b: int) -> None:
+        """The per-episode bookkeeping after the vehicles are placed (env.py _reset's tail)."""
+        N = self.n_agents
+        self.active[b], self.arrived[b] = True, False
+        for k in range(N):
+            remaining = remaining_distance(self.LP, self.LI, self.Q, self.S, self.I, b, self.cav_slot[b, k],
+                                           self.dest_x[b, k], self.exit_road[b, k], self.target_x[b, k], self.target_y[b, k])
+            self.start_remaining[b, k] = max(remaining, 1e-6)
+        self.returns[b], self.team_return[b] = 0.0, 0.0
+        scan = np.empty((LIDAR_RAYS, 2))
+        for k in range(N):
+            slot = self.cav_slot[b, k]
+            remaining = remaining_distance(self.LP, self.LI, self.Q, self.S, self.I, b, slot, self.dest_x[b, k],
+                                           self.exit_road[b, k], self.target_x[b, k], self.target_y[b, k])
+            observe(self.LP, self.LI, self.Q, self.RAMP, self.S, self.I, b, k, slot, remaining,
+                    self.start_remaining[b, k], self.turn[b, k], self.obs, scan)
+        comm_mask(self.Q, self.S, b, self.cav_slot, self.active, self.comm)
+
+    def reset(self, seeds=None) -> np.ndarray:
+        """Start an episode in every env (seeds: B ints, else the next episode seeds) -> obs (B,N,O)."""
+        if seeds is not None and len(seeds) != self.n_envs:
+            raise ValueError(f"reset(seeds=...) needs {self.n_envs} seeds, got {len(seeds)}")
+        for b in range(self.n_envs):
+            self._start_episode(b, int(seeds[b]) if seeds is not None else self._next_seed())
+        return self.obs.copy()
+
+    def _next_seed(self) -> int:
+        seed = self.episode_seed(self._episodes_started)
+        self._episodes_started += 1
+        return seed
+
+    # ---- state copy from highway-env (parity checks) ----------------------------------------
+    def load_state(self, b: int, env) -> None:
+        """Copy the state of an env.py env (CAVParallelEnv or its core) into env b, exactly: every
+        vehicle in road order with its dynamics, controller targets, route, IDM constants, lane-change
+        timer and yielding state; the CAVs' destinations and the episode counters."""
+        core = getattr(env, "core", env)
+        if core.scenario != self.scenario and not (self.scenario == "highway-far" and core.scenario == "highway-far"):
+            raise ValueError(f"load_state: a {core.scenario} env into a {self.scenario} engine")
+        self._clear(b)
+        on_road = list(core.road.vehicles)
+        off_road = [c for c in core.controlled_vehicles if c not in on_road]
+        if len(on_road) + len(off_road) > self.n_agents + self.n_hdvs:
+            raise ValueError("load_state: more vehicles than the engine has slots (spawned HDVs are not supported)")
+        cav_index = {id(c): k for k, c in enumerate(core.controlled_vehicles)}
+        for v, vehicle in enumerate(on_road + off_road):
+            S, I = self.S[b, v], self.I[b, v]
+            S[X], S[Y] = vehicle.position
+            S[HEADING], S[SPEED] = vehicle.heading, vehicle.speed
+            S[TARGET_SPEED] = vehicle.target_speed
+            S[STEERING], S[ACCELERATION] = vehicle.action["steering"], vehicle.action["acceleration"]
+            S[LENGTH], S[WIDTH], S[DIAGONAL] = vehicle.LENGTH, vehicle.WIDTH, vehicle.diagonal
+            if vehicle.impact is not None:
+                S[IMPACT_X], S[IMPACT_Y] = vehicle.impact
+                I[HAS_IMPACT] = 1
+            I[PRESENT] = vehicle in on_road
+            I[LANE], I[TARGET_LANE] = self.lane_ids[tuple(vehicle.lane_index)], self.lane_ids[tuple(vehicle.target_lane_index)]
+            I[CRASHED] = vehicle.crashed
+            I[YIELDING], I[YIELD_TIMER] = getattr(vehicle, "is_yielding", False), getattr(vehicle, "yield_timer", 0)
+            route = None if vehicle.route is None else [
+                (self.roads[(r[0], r[1])], -1 if r[2] is None else int(r[2])) for r in vehicle.route]
+            self._write_route(b, v, route)
+            if id(vehicle) in cav_index:
+                k = cav_index[id(vehicle)]
+                I[KIND], I[SPEED_INDEX] = CAV, vehicle.speed_index
+                self.cav_slot[b, k] = v
+            else:
+                if not isinstance(vehicle, IDMVehicle):
+                    raise ValueError(f"load_state: unsupported vehicle type {type(vehicle).__name__}")
+                I[KIND] = HDV
+                S[DELTA], S[TIMER] = vehicle.DELTA, vehicle.timer
+        self._next_slot = len(on_road) + len(off_road)
+        N = self.n_agents
+        if self.scenario in ("highway", "highway-far"):
+            self.dest_x[b] = core.destination_x
+        if self.scenario == "intersection":
+            for k in range(N):
+                entry, exit_ = core.entry[k], core.exit[k]
+                self.entry[b, k], self.exit[b, k], self.turn[b, k] = entry, exit_, (exit_ - entry) % 4
+                self.exit_road[b, k] = self.roads[(f"il{exit_}", f"o{exit_}")]
+                exit_lane = self.lane_ids[(f"il{exit_}", f"o{exit_}", 0)]
+                self.target_x[b, k], self.target_y[b, k] = lane_position(self.LP, self.LI, exit_lane, self.Q[Q_EXIT_DISTANCE], 0.0)
+        self.active[b], self.arrived[b] = core.active, core.arrived
+        self.start_remaining[b] = core.start_remaining
+        self.step_count[b] = core.step_count
+        self.road_steps[b] = getattr(core.road, "steps", 0)
+        self.returns[b], self.team_return[b] = 0.0, 0.0
+        comm_mask(self.Q, self.S, b, self.cav_slot, self.active, self.comm)
+
+    # ---- one step of every env ----------------------------------------------------------------
+    def step(self, actions) -> StepResult:
+        """Step all B envs with (B, N) actions; finished envs reset automatically (see StepResult)."""
+        actions = np.asarray(actions)
+        B, N = self.n_envs, self.n_agents
+        if actions.shape != (B, N):
+            raise ValueError(f"actions must have shape (n_envs, n_agents) = {(B, N)}, got {actions.shape}")
+        if not np.issubdtype(actions.dtype, np.integer):
+            raise ValueError(f"actions must be integers 0..4 {ACTIONS}, got dtype {actions.dtype}")
+        if (actions[self.active] < 0).any() or (actions[self.active] > 4).any():
+            raise ValueError(f"actions of active CAVs must be in 0..4 {ACTIONS}")
+        actions = np.where(self.active, actions, IDLE).astype(np.int64)
+        running = np.ones(B, dtype=np.bool_)
+        simulate(self.LP, self.LI, self.RI, self.NODE_OUT, self.P, self.S, self.I, self.road_steps, actions,
+                 self.cav_slot, running)
+        rewards = np.zeros((B, N))
+        acting, crashed, arrived = (np.zeros((B, N), dtype=np.bool_) for _ in range(3))
+        terminated, truncated = np.zeros(B, dtype=np.bool_), np.zeros(B, dtype=np.bool_)
+        finish_step(self.LP, self.LI, self.RI, self.Q, self.RAMP, self.LEAVING, self.S, self.I, running,
+                    self.step_count, self.cav_slot, self.active, self.arrived, self.dest_x, self.exit_road,
+                    self.target_x, self.target_y, self.start_remaining, self.turn, self.obs, rewards, acting,
+                    crashed, arrived, terminated, truncated, self.comm)
+        team = rewards.mean(axis=1)
+        self.returns += rewards
+        self.team_return += team
+        done = terminated | truncated
+        tail_reward = float(arrived_reward(self.Q)) if self.Q[Q_V2] else 0.0
+        all_arrived = self.arrived.all(axis=1)
+        tail_steps = np.where(all_arrived & (self.Q[Q_V2] > 0), self.config["max_steps"] - self.step_count, 0)
+        final_obs = self.obs.copy()
+        episodes = []
+        for b in np.flatnonzero(done):
+            tail = tail_steps[b] * tail_reward
+            episodes.append((int(b), {
+                "arrived_all": bool(all_arrived[b]),
+                "collided": bool(any(self.I[b, self.cav_slot[b, k], CRASHED] for k in range(N))),
+                "team_return": float(self.team_return[b] + tail),
+                "agent_returns": [float(r + tail) for r in self.returns[b]],
+                "steps": int(self.step_count[b]),
+                "tail_steps": int(tail_steps[b]),
+            }))
+            self._start_episode(b, self._next_seed())
+        return StepResult(
+            obs=self.obs.copy(), final_obs=final_obs, rewards=rewards, team_reward=team, acting=acting,
+            crashed=crashed, arrived=arrived, terminated=terminated, truncated=truncated, done=done,
+            tail_steps=tail_steps, tail_reward=tail_reward, active=self.active.copy(), comm_mask=self.comm.copy(),
+            episodes=episodes)
