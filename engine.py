@@ -40,6 +40,7 @@ another), then the road's objects. Column names are the constants below.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -63,6 +64,7 @@ KP_HEADING = ControlledVehicle.KP_HEADING
 KP_LATERAL = ControlledVehicle.KP_LATERAL
 MAX_STEERING_ANGLE = ControlledVehicle.MAX_STEERING_ANGLE
 MAX_SPEED, MIN_SPEED = Vehicle.MAX_SPEED, Vehicle.MIN_SPEED
+VEHICLE_DIAGONAL = np.sqrt(Vehicle.LENGTH ** 2 + Vehicle.WIDTH ** 2)  # RoadObject.diagonal
 VEHICLE_LENGTH = AbstractLane.VEHICLE_LENGTH  # lane ends/starts are padded by this [m]
 LIDAR_RAYS, LIDAR_RANGE = reference.LIDAR_RAYS, reference.LIDAR_RANGE
 ACTIONS = {0: "LANE_LEFT", 1: "IDLE", 2: "LANE_RIGHT", 3: "FASTER", 4: "SLOWER"}
@@ -76,7 +78,7 @@ N_FLOAT = 14
 # ROUTE_LEN -1 = no route (route None), 0 = an emptied route ([]).
 PRESENT, KIND, LANE, TARGET_LANE, SPEED_INDEX, CRASHED, HAS_IMPACT = range(7)
 YIELDING, YIELD_TIMER, ROUTE_LEN, ROUTE = range(7, 11)
-MAX_ROUTE = 4
+MAX_ROUTE = 8  # the intersection's longest planned route has 6 roads (around and back)
 N_INT = ROUTE + 2 * MAX_ROUTE
 CAV, HDV, OBSTACLE = 0, 1, 2  # KIND values
 
@@ -1069,6 +1071,174 @@ def finish_step(LP, LI, RI, Q, RAMP, LEAVING, S, I, running, step_count, cav_slo
 
 
 # --------------------------------------------------------------------------------------------
+# env.py's reset (_place_vehicles), draw by draw on the env's numpy Generator (numba draws the
+# same numbers from a Generator as numpy does, and advances the same state).
+# --------------------------------------------------------------------------------------------
+(R_N_CAVS, R_N_HDVS, R_S_LO, R_S_HI, R_ARRIVE, R_V1, R_DELTA_LO, R_DELTA_HI, R_LANE_CHANGE_DELAY,
+ R_MIN_GAP, R_OTHER_GAP, R_LENGTH, R_WIDTH, R_DIAGONAL) = range(14)
+N_R = 14
+
+
+@njit(**JIT)
+def free_slot(LP, LI, R, S, I, b, n_placed, rng, lanes, low, high):
+    """env.py _free_slot: a random (lane, longitudinal) at least MIN_SPAWN_GAP from every vehicle
+    placed so far in its lane and 6 m from any other; (-1, 0) after 200 failed tries."""
+    for _ in range(200):
+        lane = lanes[rng.integers(0, len(lanes))]
+        x = rng.uniform(low, high)
+        px, py = lane_position(LP, LI, lane, x, 0.0)
+        free = True
+        for v in range(n_placed):
+            gap = np.sqrt((S[b, v, X] - px) ** 2 + (S[b, v, Y] - py) ** 2)
+            gap -= R[R_MIN_GAP] if I[b, v, LANE] == lane else R[R_OTHER_GAP]
+            if gap < 0:
+                free = False
+                break
+        if free:
+            return lane, x
+    return -1, 0.0
+
+
+@njit(**JIT)
+def add_vehicle(LP, LI, R, S, I, b, v, kind, lane, longitudinal, speed):
+    """RoadObject.make_on_lane / Vehicle(road, position, heading, speed): position and heading
+    from the lane, lane index = the closest lane, target lane = that lane, target speed = speed."""
+    x, y = lane_position(LP, LI, lane, longitudinal, 0.0)
+    heading = lane_heading_at(LP, LI, lane, longitudinal)
+    S[b, v, X], S[b, v, Y], S[b, v, HEADING], S[b, v, SPEED] = x, y, heading, speed
+    S[b, v, LENGTH], S[b, v, WIDTH], S[b, v, DIAGONAL] = R[R_LENGTH], R[R_WIDTH], R[R_DIAGONAL]
+    S[b, v, TARGET_SPEED] = speed
+    I[b, v, PRESENT], I[b, v, KIND] = 1, kind
+    I[b, v, LANE] = closest_lane(LP, LI, x, y, heading)
+    I[b, v, TARGET_LANE] = I[b, v, LANE]
+    I[b, v, ROUTE_LEN] = -1
+
+
+@njit(**JIT)
+def add_cav(LP, LI, P, R, S, I, b, v, lane, longitudinal, speed):
+    """MDPVehicle(road, position, heading, speed): the target speed snaps to a target speed."""
+    add_vehicle(LP, LI, R, S, I, b, v, CAV, lane, longitudinal, speed)
+    index = speed_to_index(P, speed)
+    I[b, v, SPEED_INDEX] = index
+    S[b, v, TARGET_SPEED] = P[P_TS0 + index]
+
+
+@njit(**JIT)
+def add_hdv(LP, LI, R, S, I, b, v, lane, longitudinal, speed, rng):
+    """IDMVehicle.make_on_lane + randomize_behavior: timer from the position, DELTA drawn."""
+    add_vehicle(LP, LI, R, S, I, b, v, HDV, lane, longitudinal, speed)
+    S[b, v, TIMER] = ((S[b, v, X] + S[b, v, Y]) * np.pi) % R[R_LANE_CHANGE_DELAY]
+    S[b, v, DELTA] = rng.uniform(R[R_DELTA_LO], R[R_DELTA_HI])
+
+
+@njit(**JIT)
+def copy_route(I, b, v, table, lane, destination):
+    """ControlledVehicle.plan_route_to(destination), precomputed per (lane, destination)."""
+    n = table[lane, destination, 0]
+    I[b, v, ROUTE_LEN] = n
+    for k in range(2 * n):
+        I[b, v, ROUTE + k] = table[lane, destination, 1 + k]
+
+
+@njit(**JIT)
+def place_highway(LP, LI, P, R, S, I, b, rng, lanes, cav_slot, dest_x):
+    """env.py HighwayScenario._place_vehicles: CAVs and HDVs in random order, random lane,
+    position and speed; an HDV's target speed is drawn before its DELTA (`self._hdv(...).target_speed
+    = uniform(...)` evaluates the right-hand side first)."""
+    n_cavs, n_hdvs = int(R[R_N_CAVS]), int(R[R_N_HDVS])
+    lo, hi = R[R_S_LO], R[R_S_HI]
+    span = max(60.0, 30.0 * (n_cavs + n_hdvs) / len(lanes) * 2)
+    order = rng.permutation(n_cavs + n_hdvs)  # kinds = [cav] * n_cavs + [hdv] * n_hdvs, permuted
+    k = 0
+    for v in range(n_cavs + n_hdvs):
+        lane, x = free_slot(LP, LI, R, S, I, b, v, rng, lanes, 50.0, 50.0 + span)
+        if lane < 0:
+            return False
+        speed = rng.uniform(lo, hi)
+        if order[v] < n_cavs:
+            add_cav(LP, LI, P, R, S, I, b, v, lane, x, speed)
+            cav_slot[b, k] = v
+            dest_x[b, k] = S[b, v, X] + R[R_ARRIVE]
+            k += 1
+        else:
+            target_speed = rng.uniform(lo, hi)
+            add_hdv(LP, LI, R, S, I, b, v, lane, x, speed, rng)
+            S[b, v, TARGET_SPEED] = target_speed
+    return True
+
+
+@njit(**JIT)
+def place_intersection(LP, LI, P, R, S, I, b, rng, starts, entries, routes, cav_slot, entry, exit_):
+    """env.py IntersectionScenario._place_vehicles: CAV k on approach road k % 4 (v2: at starts[k],
+    drawn before by env.py's own _v2_starts; v1: 60 m - 15 m per wave +- 2 m), random exit, speed;
+    HDVs at a free spot of a random approach road, random exit."""
+    n_cavs, n_hdvs = int(R[R_N_CAVS]), int(R[R_N_HDVS])
+    lo, hi = R[R_S_LO], R[R_S_HI]
+    for k in range(n_cavs):
+        e = k % 4
+        offset = rng.integers(1, 4)
+        if R[R_V1] > 0:
+            longitudinal = 60.0 - 15.0 * (k // 4) + rng.uniform(-2.0, 2.0)
+        else:
+            longitudinal = starts[k]
+        speed = rng.uniform((lo + hi) / 2, hi)
+        add_cav(LP, LI, P, R, S, I, b, k, entries[e], longitudinal, speed)
+        cav_slot[b, k] = k
+        entry[b, k], exit_[b, k] = e, (e + offset) % 4
+        copy_route(I, b, k, routes, I[b, k, LANE], exit_[b, k])
+    for j in range(n_hdvs):
+        v = n_cavs + j
+        lane, x = free_slot(LP, LI, R, S, I, b, v, rng, entries, 0.0, 95.0)
+        if lane < 0:
+            return False
+        e = 0
+        while entries[e] != lane:
+            e += 1
+        destination = (e + rng.integers(1, 4)) % 4
+        add_hdv(LP, LI, R, S, I, b, v, lane, x, rng.uniform((lo + hi) / 2, hi), rng)
+        copy_route(I, b, v, routes, I[b, v, LANE], destination)
+    return True
+
+
+@njit(**JIT)
+def place_merge(LP, LI, P, R, S, I, b, rng, cav_lanes, cav_low, cav_high, mains, cav_slot):
+    """env.py MergeScenario._place_vehicles: CAV slots (ramp, main lane 1, main lane 0, ramp
+    further back) at a free spot, slow half of the speed range; HDVs on the main road."""
+    n_cavs, n_hdvs = int(R[R_N_CAVS]), int(R[R_N_HDVS])
+    lo, hi = R[R_S_LO], R[R_S_HI]
+    for k in range(n_cavs):
+        lane, x = free_slot(LP, LI, R, S, I, b, k, rng, cav_lanes[k:k + 1], cav_low[k], cav_high[k])
+        if lane < 0:
+            return False
+        add_cav(LP, LI, P, R, S, I, b, k, lane, x, rng.uniform(lo, (lo + hi) / 2))
+        cav_slot[b, k] = k
+    for j in range(n_hdvs):
+        v = n_cavs + j
+        lane, x = free_slot(LP, LI, R, S, I, b, v, rng, mains, 0.0, 130.0)
+        if lane < 0:
+            return False
+        add_hdv(LP, LI, R, S, I, b, v, lane, x, rng.uniform(lo, hi), rng)
+        S[b, v, TARGET_SPEED] = rng.uniform(lo, hi)
+    return True
+
+
+@njit(**JIT)
+def begin_episode(LP, LI, Q, RAMP, S, I, b, cav_slot, active, arrived, dest_x, exit_road, target_x,
+                  target_y, start_remaining, turn, obs, comm):
+    """The end of env.py _reset and CAVParallelEnv.reset: every CAV active, start distances
+    (max(remaining, 1e-6)), first observations, comm_mask."""
+    scan = np.empty((LIDAR_RAYS, 2))
+    for k in range(cav_slot.shape[1]):
+        active[b, k], arrived[b, k] = True, False
+        slot = cav_slot[b, k]
+        remaining = remaining_distance(LP, LI, Q, S, I, b, slot, dest_x[b, k], exit_road[b, k],
+                                       target_x[b, k], target_y[b, k])
+        start_remaining[b, k] = max(remaining, 1e-6)
+        observe(LP, LI, Q, RAMP, S, I, b, k, slot, remaining, start_remaining[b, k], turn[b, k], obs, scan)
+    comm_mask(Q, S, b, cav_slot, active, comm)
+
+
+# --------------------------------------------------------------------------------------------
 # Python side: tables from env.py's road, the reset, state copies, and the batched env.
 # --------------------------------------------------------------------------------------------
 def _network_tables(network, objects_road):
@@ -1184,6 +1354,7 @@ class BatchedScenario:
         self.episode_seed = episode_seed or (lambda k: int(np.random.SeedSequence([0 if seed is None else seed, k]).generate_state(1)[0]))
         self._episodes_started = 0
         self._build_parameters(core)
+        self._build_reset_tables()
         B, N, V = self.n_envs, self.n_agents, self.n_slots
         self.S = np.zeros((B, V, N_FLOAT))
         self.I = np.zeros((B, V, N_INT), dtype=np.int64)
@@ -1245,12 +1416,56 @@ class BatchedScenario:
         self.RAMP = np.array([k[:2] in ramp or k == ("b", "c", 2) for k in self.lane_ids], dtype=np.bool_)
         self.LEAVING = np.array(["il" in f and "o" in t for (f, t) in self.roads], dtype=np.bool_)
 
-    # ---- vehicles -------------------------------------------------------------------------
+    # ---- reset ----------------------------------------------------------------------------
+    def _build_reset_tables(self) -> None:
+        """Everything env.py's _place_vehicles reads, as arrays for the compiled placement."""
+        cfg, hdv = self.config, self.hdv_class
+        R = np.zeros(N_R)
+        R[R_N_CAVS], R[R_N_HDVS] = cfg["n_cavs"], cfg["n_hdvs"]
+        R[R_S_LO], R[R_S_HI] = cfg["speed_range"]
+        lo, hi = cfg["speed_range"]
+        R[R_ARRIVE] = reference.SCENARIOS[self.scenario].get("arrival_fraction", 0.0) * (lo + hi) / 2 * cfg["max_steps"]
+        R[R_V1] = cfg["version"] == "v1"
+        R[R_DELTA_LO], R[R_DELTA_HI] = hdv.DELTA_RANGE
+        R[R_LANE_CHANGE_DELAY] = hdv.LANE_CHANGE_DELAY
+        R[R_MIN_GAP], R[R_OTHER_GAP] = reference.MIN_SPAWN_GAP, 6.0  # env.py _free_slot
+        R[R_LENGTH], R[R_WIDTH], R[R_DIAGONAL] = Vehicle.LENGTH, Vehicle.WIDTH, VEHICLE_DIAGONAL
+        self.R = R
+        ids = self.lane_ids
+        if self.scenario in ("highway", "highway-far"):
+            self.highway_lanes = np.array([ids[("0", "1", i)] for i in range(cfg["lanes_count"])])
+        if self.scenario == "intersection":
+            self.entries = np.array([ids[(f"o{e}", f"ir{e}", 0)] for e in range(4)])
+            self.exit_roads = np.array([self.roads[(f"il{e}", f"o{e}")] for e in range(4)])
+            exit_lanes = [ids[(f"il{e}", f"o{e}", 0)] for e in range(4)]
+            self.exit_targets = np.array([lane_position(self.LP, self.LI, l, self.Q[Q_EXIT_DISTANCE], 0.0) for l in exit_lanes])
+            # plan_route_to(o{d}) from each lane: [lane] + the roads of the shortest path
+            network = self.template.core.road.network
+            self.routes = np.zeros((len(ids), 4, 1 + 2 * MAX_ROUTE), dtype=np.int64)
+            for (f, t, i), l in ids.items():
+                for d in range(4):
+                    path = network.shortest_path(t, f"o{d}")
+                    route = [(self.roads[(f, t)], i)] + [(self.roads[(path[j], path[j + 1])], -1) for j in range(len(path) - 1)]
+                    if len(route) > MAX_ROUTE:
+                        raise ValueError(f"engine: routes longer than {MAX_ROUTE} are not supported")
+                    self.routes[l, d, 0] = len(route)
+                    self.routes[l, d, 1:1 + 2 * len(route)] = np.array(route).ravel()
+        if self.scenario == "merge":
+            slots = self.MERGE_CAV_SLOTS
+            self.merge_cav_lanes = np.array([ids[lane] for lane, _, _ in slots])
+            self.merge_cav_low = np.array([low for _, low, _ in slots])
+            self.merge_cav_high = np.array([high for _, _, high in slots])
+            self.merge_mains = np.array([ids[("a", "b", 0)], ids[("a", "b", 1)]])
+
+    # env.py MergeScenario._place_vehicles' CAV slots: ramp, main lane 1, main lane 0, ramp further back
+    MERGE_CAV_SLOTS = [(("j", "k", 0), 90.0, 120.0), (("a", "b", 1), 40.0, 110.0),
+                       (("a", "b", 0), 40.0, 110.0), (("j", "k", 0), 40.0, 75.0)]
+
     def _clear(self, b: int) -> None:
+        """An empty road for env b: no vehicles, the road's objects in the last slots."""
         self.S[b], self.I[b] = 0.0, 0
         self.I[b, :, ROUTE_LEN] = -1
-        self._next_slot = 0
-        for j, o in enumerate(self.objects):  # the road's objects, after every vehicle slot
+        for j, o in enumerate(self.objects):
             v = self.n_agents + self.n_hdvs + j
             self.S[b, v, [X, Y]] = o.position
             self.S[b, v, HEADING], self.S[b, v, SPEED] = o.heading, o.speed
@@ -1258,173 +1473,40 @@ class BatchedScenario:
             self.I[b, v, PRESENT], self.I[b, v, KIND] = 1, OBSTACLE
             self.I[b, v, LANE] = self.lane_ids[o.lane_index]
         self.road_steps[b] = self.step_count[b] = 0
+        self.returns[b], self.team_return[b] = 0.0, 0.0
 
-    def _add_vehicle(self, b: int, kind: int, lane: int, longitudinal: float, speed: float) -> int:
-        """A vehicle on a lane (RoadObject.make_on_lane / the CAV constructor): position and heading
-        from the lane, lane index = the closest lane (RoadObject.__init__)."""
-        v = self._next_slot
-        self._next_slot += 1
-        x, y = lane_position(self.LP, self.LI, lane, longitudinal, 0.0)
-        heading = lane_heading_at(self.LP, self.LI, lane, longitudinal)
-        S, I = self.S[b, v], self.I[b, v]
-        S[X], S[Y], S[HEADING], S[SPEED] = x, y, heading, speed
-        S[LENGTH], S[WIDTH] = Vehicle.LENGTH, Vehicle.WIDTH
-        S[DIAGONAL] = np.sqrt(Vehicle.LENGTH ** 2 + Vehicle.WIDTH ** 2)
-        I[PRESENT], I[KIND] = 1, kind
-        I[LANE] = I[TARGET_LANE] = closest_lane(self.LP, self.LI, x, y, heading)
-        S[TARGET_SPEED] = speed
-        return v
-
-    def _add_cav(self, b: int, k: int, lane: int, longitudinal: float, speed: float) -> int:
-        """MDPVehicle(road, position, heading, speed): target speed snapped to the nearest target speed."""
-        v = self._add_vehicle(b, CAV, lane, longitudinal, speed)
-        index = speed_to_index(self.P, speed)
-        self.I[b, v, SPEED_INDEX] = index
-        self.S[b, v, TARGET_SPEED] = self.target_speeds[index]
-        self.cav_slot[b, k] = v
-        return v
-
-    def _add_hdv(self, b: int, lane: int, longitudinal: float, speed: float, rng) -> int:
-        """IDMVehicle.make_on_lane + randomize_behavior (DELTA drawn from the env's generator)."""
-        v = self._add_vehicle(b, HDV, lane, longitudinal, speed)
-        self.S[b, v, TIMER] = (np.sum(self.S[b, v, [X, Y]]) * np.pi) % self.hdv_class.LANE_CHANGE_DELAY
-        self.S[b, v, DELTA] = rng.uniform(low=self.hdv_class.DELTA_RANGE[0], high=self.hdv_class.DELTA_RANGE[1])
-        return v
-
-    def _plan_route(self, b: int, v: int, destination: str) -> None:
-        """ControlledVehicle.plan_route_to(destination), on the scenario's network."""
-        network = self.template.core.road.network
-        lane_key = next(k for k, i in self.lane_ids.items() if i == self.I[b, v, LANE])
-        path = network.shortest_path(lane_key[1], destination)
-        route = [(self.roads[lane_key[:2]], lane_key[2])]
-        route += [(self.roads[(path[i], path[i + 1])], -1) for i in range(len(path) - 1)]
-        self._write_route(b, v, route)
-
-    def _write_route(self, b: int, v: int, route) -> None:
-        if route is None:
-            self.I[b, v, ROUTE_LEN] = -1
-            return
-        if len(route) > MAX_ROUTE:
-            raise ValueError(f"engine: routes longer than {MAX_ROUTE} are not supported")
-        self.I[b, v, ROUTE_LEN] = len(route)
-        for k, (road, lane_id) in enumerate(route):
-            self.I[b, v, ROUTE + 2 * k], self.I[b, v, ROUTE + 2 * k + 1] = road, lane_id
-
-    def _free_slot(self, b: int, rng, lanes: list, low: float, high: float, tries: int = 200):
-        """env.py _free_slot: a random (lane, longitudinal) clear of every vehicle placed so far."""
-        for _ in range(tries):
-            lane = lanes[rng.integers(len(lanes))]
-            x = rng.uniform(low, high)
-            px, py = lane_position(self.LP, self.LI, lane, x, 0.0)
-            ok = True
-            for v in range(self._next_slot):
-                gap = np.linalg.norm(self.S[b, v, [X, Y]] - np.array([px, py]))
-                gap -= reference.MIN_SPAWN_GAP if self.I[b, v, LANE] == lane else 6.0
-                if gap < 0:
-                    ok = False
-                    break
-            if ok:
-                return lane, x
-        raise RuntimeError(f"{self.scenario}: no free spawn slot in [{low}, {high}] m")
-
-    # ---- reset: env.py's _place_vehicles, draw by draw --------------------------------------
-    def _place_highway(self, b: int, rng) -> None:
-        """env.py HighwayScenario._place_vehicles."""
-        cfg = self.config
-        lo, hi = cfg["speed_range"]
-        lanes = [self.lane_ids[("0", "1", i)] for i in range(cfg["lanes_count"])]
-        n_vehicles = cfg["n_cavs"] + cfg["n_hdvs"]
-        span = max(60.0, 30.0 * n_vehicles / len(lanes) * 2)
-        kinds = ["cav"] * cfg["n_cavs"] + ["hdv"] * cfg["n_hdvs"]
-        kinds = [kinds[j] for j in rng.permutation(len(kinds))]
-        arrive = reference.SCENARIOS[self.scenario]["arrival_fraction"] * (lo + hi) / 2 * cfg["max_steps"]
-        k = 0
-        for kind in kinds:
-            lane, x = self._free_slot(b, rng, lanes, 50.0, 50.0 + span)
-            speed = rng.uniform(lo, hi)
-            if kind == "cav":
-                v = self._add_cav(b, k, lane, x, speed)
-                self.dest_x[b, k] = self.S[b, v, X] + arrive
-                k += 1
-            else:  # `self._hdv(...).target_speed = uniform(...)`: the right-hand side is drawn first
-                target_speed = rng.uniform(lo, hi)
-                v = self._add_hdv(b, lane, x, speed, rng)
-                self.S[b, v, TARGET_SPEED] = target_speed
-
-    def _place_intersection(self, b: int, rng) -> None:
-        """env.py IntersectionScenario._place_vehicles (v2 geometry, or v1)."""
-        cfg = self.config
-        lo, hi = cfg["speed_range"]
-        cls = reference.IntersectionScenario
-        v1 = cfg["version"] == "v1"
-        starts = None
-        if not v1:  # the same function env.py uses, on this env's generator
-            shim = type("Shim", (), {k: getattr(cls, k) for k in ("V2_START", "V2_SPACING", "V2_SAME_ROAD_GAP")})()
-            shim.np_random = rng
-            starts = cls._v2_starts(shim, cfg["n_cavs"])
-        for k in range(cfg["n_cavs"]):
-            entry = k % 4
-            offset = rng.integers(1, 4)
-            longitudinal = 60.0 - 15.0 * (k // 4) + rng.uniform(-2.0, 2.0) if v1 else float(starts[k])
-            speed = rng.uniform((lo + hi) / 2, hi)
-            v = self._add_cav(b, k, self.lane_ids[(f"o{entry}", f"ir{entry}", 0)], longitudinal, speed)
-            exit_ = (entry + offset) % 4
-            self._plan_route(b, v, f"o{exit_}")
-            self.entry[b, k], self.exit[b, k] = entry, exit_
-            self.turn[b, k] = (exit_ - entry) % 4
-            self.exit_road[b, k] = self.roads[(f"il{exit_}", f"o{exit_}")]
-            exit_lane = self.lane_ids[(f"il{exit_}", f"o{exit_}", 0)]
-            self.target_x[b, k], self.target_y[b, k] = lane_position(self.LP, self.LI, exit_lane, self.Q[Q_EXIT_DISTANCE], 0.0)
-        entries = [self.lane_ids[(f"o{e}", f"ir{e}", 0)] for e in range(4)]
-        for _ in range(cfg["n_hdvs"]):
-            lane, x = self._free_slot(b, rng, entries, 0.0, 95.0)
-            entry = entries.index(lane)
-            exit_ = (entry + rng.integers(1, 4)) % 4
-            v = self._add_hdv(b, lane, x, rng.uniform((lo + hi) / 2, hi), rng)
-            self._plan_route(b, v, f"o{exit_}")
-
-    # env.py MergeScenario._place_vehicles' CAV slots: ramp, main lane 1, main lane 0, ramp further back
-    MERGE_CAV_SLOTS = [(("j", "k", 0), 90.0, 120.0), (("a", "b", 1), 40.0, 110.0),
-                       (("a", "b", 0), 40.0, 110.0), (("j", "k", 0), 40.0, 75.0)]
-
-    def _place_merge(self, b: int, rng) -> None:
-        """env.py MergeScenario._place_vehicles."""
-        cfg = self.config
-        lo, hi = cfg["speed_range"]
-        for k in range(cfg["n_cavs"]):
-            lane_key, low, high = self.MERGE_CAV_SLOTS[k]
-            lane, x = self._free_slot(b, rng, [self.lane_ids[lane_key]], low, high)
-            self._add_cav(b, k, lane, x, rng.uniform(lo, (lo + hi) / 2))
-        mains = [self.lane_ids[("a", "b", 0)], self.lane_ids[("a", "b", 1)]]
-        for _ in range(cfg["n_hdvs"]):
-            lane, x = self._free_slot(b, rng, mains, 0.0, 130.0)
-            v = self._add_hdv(b, lane, x, rng.uniform(lo, hi), rng)
-            self.S[b, v, TARGET_SPEED] = rng.uniform(lo, hi)
+    def _intersection_targets(self, b: int) -> None:
+        """Per-CAV exit road, arrival point and turn from entry/exit (env.py _arrived/_remaining)."""
+        self.exit_road[b] = self.exit_roads[self.exit[b]]
+        self.target_x[b], self.target_y[b] = self.exit_targets[self.exit[b]].T
+        self.turn[b] = (self.exit[b] - self.entry[b]) % 4
 
     def _start_episode(self, b: int, seed: int) -> None:
-        """env.py reset(seed) for env b: gymnasium's generator, _place_vehicles, start state."""
+        """env.py reset(seed) for env b: gymnasium's generator for the seed, _place_vehicles, the
+        first observations."""
         rng, _ = seeding.np_random(seed)
         self._clear(b)
-        {0: self._place_highway, 1: self._place_intersection, 2: self._place_merge}[int(self.Q[Q_CODE])](b, rng)
-        self._begin(b)
-
-    def _begin(self, b: int) -> None:
-        """The per-episode bookkeeping after the vehicles are placed (env.py _reset's tail)."""
-        N = self.n_agents
-        self.active[b], self.arrived[b] = True, False
-        for k in range(N):
-            remaining = remaining_distance(self.LP, self.LI, self.Q, self.S, self.I, b, self.cav_slot[b, k],
-                                           self.dest_x[b, k], self.exit_road[b, k], self.target_x[b, k], self.target_y[b, k])
-            self.start_remaining[b, k] = max(remaining, 1e-6)
-        self.returns[b], self.team_return[b] = 0.0, 0.0
-        scan = np.empty((LIDAR_RAYS, 2))
-        for k in range(N):
-            slot = self.cav_slot[b, k]
-            remaining = remaining_distance(self.LP, self.LI, self.Q, self.S, self.I, b, slot, self.dest_x[b, k],
-                                           self.exit_road[b, k], self.target_x[b, k], self.target_y[b, k])
-            observe(self.LP, self.LI, self.Q, self.RAMP, self.S, self.I, b, k, slot, remaining,
-                    self.start_remaining[b, k], self.turn[b, k], self.obs, scan)
-        comm_mask(self.Q, self.S, b, self.cav_slot, self.active, self.comm)
+        args = (self.LP, self.LI, self.P, self.R, self.S, self.I, b, rng)
+        code = int(self.Q[Q_CODE])
+        if code == 0:
+            placed = place_highway(*args, self.highway_lanes, self.cav_slot, self.dest_x)
+        elif code == 1:
+            starts = np.zeros(self.n_agents)
+            if self.config["version"] != "v1":  # env.py's own _v2_starts, on this generator
+                cls = reference.IntersectionScenario
+                shim = type("Shim", (), {k: getattr(cls, k) for k in ("V2_START", "V2_SPACING", "V2_SAME_ROAD_GAP")})()
+                shim.np_random = rng
+                starts = cls._v2_starts(shim, self.n_agents)
+            placed = place_intersection(*args, starts, self.entries, self.routes, self.cav_slot, self.entry, self.exit)
+            self._intersection_targets(b)
+        else:
+            placed = place_merge(*args, self.merge_cav_lanes, self.merge_cav_low, self.merge_cav_high,
+                                 self.merge_mains, self.cav_slot)
+        if not placed:
+            raise RuntimeError(f"{self.scenario}: no free spawn slot (seed {seed})")
+        begin_episode(self.LP, self.LI, self.Q, self.RAMP, self.S, self.I, b, self.cav_slot, self.active,
+                      self.arrived, self.dest_x, self.exit_road, self.target_x, self.target_y,
+                      self.start_remaining, self.turn, self.obs, self.comm)
 
     def reset(self, seeds=None) -> np.ndarray:
         """Start an episode in every env (seeds: B ints, else the next episode seeds) -> obs (B,N,O)."""
@@ -1438,6 +1520,16 @@ class BatchedScenario:
         seed = self.episode_seed(self._episodes_started)
         self._episodes_started += 1
         return seed
+
+    def _write_route(self, b: int, v: int, route) -> None:
+        if route is None:
+            self.I[b, v, ROUTE_LEN] = -1
+            return
+        if len(route) > MAX_ROUTE:
+            raise ValueError(f"engine: routes longer than {MAX_ROUTE} are not supported")
+        self.I[b, v, ROUTE_LEN] = len(route)
+        for k, (road, lane_id) in enumerate(route):
+            self.I[b, v, ROUTE + 2 * k], self.I[b, v, ROUTE + 2 * k + 1] = road, lane_id
 
     # ---- state copy from highway-env (parity checks) ----------------------------------------
     def load_state(self, b: int, env) -> None:
@@ -1479,17 +1571,12 @@ class BatchedScenario:
                     raise ValueError(f"load_state: unsupported vehicle type {type(vehicle).__name__}")
                 I[KIND] = HDV
                 S[DELTA], S[TIMER] = vehicle.DELTA, vehicle.timer
-        self._next_slot = len(on_road) + len(off_road)
         N = self.n_agents
         if self.scenario in ("highway", "highway-far"):
             self.dest_x[b] = core.destination_x
         if self.scenario == "intersection":
-            for k in range(N):
-                entry, exit_ = core.entry[k], core.exit[k]
-                self.entry[b, k], self.exit[b, k], self.turn[b, k] = entry, exit_, (exit_ - entry) % 4
-                self.exit_road[b, k] = self.roads[(f"il{exit_}", f"o{exit_}")]
-                exit_lane = self.lane_ids[(f"il{exit_}", f"o{exit_}", 0)]
-                self.target_x[b, k], self.target_y[b, k] = lane_position(self.LP, self.LI, exit_lane, self.Q[Q_EXIT_DISTANCE], 0.0)
+            self.entry[b], self.exit[b] = core.entry, core.exit
+            self._intersection_targets(b)
         self.active[b], self.arrived[b] = core.active, core.arrived
         self.start_remaining[b] = core.start_remaining
         self.step_count[b] = core.step_count
