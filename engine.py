@@ -1631,3 +1631,81 @@ class BatchedScenario:
             crashed=crashed, arrived=arrived, terminated=terminated, truncated=truncated, done=done,
             tail_steps=tail_steps, tail_reward=tail_reward, active=self.active.copy(), comm_mask=self.comm.copy(),
             episodes=episodes)
+
+
+# --------------------------------------------------------------------------------------------
+# Parity with env.py: step both simulators with the same actions and compare everything.
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Divergence:
+    """The first difference between env.py and the engine in one episode."""
+
+    seed: int
+    step: int
+    what: str  # "reset", "obs", "reward", "acting", "termination", "truncation", "crash", "comm_mask", "metrics"
+    detail: str
+
+
+def compare_episode(scenario: str, seed: int, policy, engine: "BatchedScenario | None" = None,
+                    obs_tolerance: float = 1e-5, reward_tolerance: float = 1e-9, on_step=None, **overrides):
+    """Play one episode of env.py (seed) and of the engine, started from a copy of env.py's
+    reset state, with the actions a policy chooses on env.py (policies.py's interface:
+    `policy.reset(env, seed)`, `policy.act(env) -> {agent: action}`); compare
+    every step's observations (within obs_tolerance), rewards, acting agents, terminations,
+    truncations, crashes, comm_mask and the final episode metrics. Also checks that the engine's
+    own reset for the seed equals env.py's. `on_step(engine)`, if given, sees the engine before
+    each step (tests use it to check that lane changes or yields did happen).
+    -> (steps played, Divergence or None, env.py's episode_metrics or None if it diverged)."""
+    env = reference.make_env(scenario, **overrides)
+    obs, _ = env.reset(seed=seed)
+    engine = engine or BatchedScenario(scenario, 1, **overrides)
+    engine._start_episode(0, seed)
+    own_S, own_I, own_obs = engine.S[0].copy(), engine.I[0].copy(), engine.obs[0].copy()
+    engine.load_state(0, env)
+    reference_obs = np.stack([obs[a] for a in env.possible_agents])
+    if (np.abs(own_S - engine.S[0]).max() > 1e-12 or (own_I != engine.I[0]).any()
+            or np.abs(own_obs - reference_obs).max() > obs_tolerance):
+        return 0, Divergence(seed, 0, "reset", "the engine's reset differs from env.py's"), None
+    agents = env.possible_agents
+    policy.reset(env, seed)
+    steps = 0
+    while env.agents:
+        chosen = policy.act(env)
+        actions = np.array([[chosen.get(a, IDLE) for a in agents]], dtype=np.int64)
+        if on_step is not None:
+            on_step(engine)
+        o, r, term, trunc, info = env.step(chosen)
+        res = engine.step(actions)
+        steps += 1
+        acting = [i for i, a in enumerate(agents) if a in o]
+
+        def fail(what, detail):
+            return steps, Divergence(seed, steps, what, detail), None
+
+        if list(np.flatnonzero(res.acting[0])) != acting:
+            return fail("acting", f"env.py {acting}, engine {list(np.flatnonzero(res.acting[0]))}")
+        for i in acting:
+            a = agents[i]
+            gap = np.abs(o[a] - res.final_obs[0, i])
+            if gap.max() > obs_tolerance:
+                name = reference.observation_layout(scenario)[int(np.argmax(gap))]
+                return fail("obs", f"{a}: {name} differs by {gap.max():.3g}")
+            if abs(r[a] - res.rewards[0, i]) > reward_tolerance:
+                return fail("reward", f"{a}: env.py {r[a]:.9f}, engine {res.rewards[0, i]:.9f}")
+            if term[a] != bool(res.terminated[0] or res.arrived[0, i]):
+                return fail("termination", f"{a}: env.py {term[a]}")
+            if trunc[a] != bool(res.truncated[0] and not (res.terminated[0] or res.arrived[0, i])):
+                return fail("truncation", f"{a}: env.py {trunc[a]}")
+            engine_crashed = bool(res.crashed[0, i]) or (not res.done[0] and engine.I[0, engine.cav_slot[0, i], CRASHED])
+            if info[a]["crashed"] != engine_crashed and not (res.done[0] and info[a]["crashed"]):
+                return fail("crash", f"{a}: env.py crashed={info[a]['crashed']}")
+        if bool(env.agents) == bool(res.done[0]):
+            return fail("termination", f"episode over: env.py {not env.agents}, engine {bool(res.done[0])}")
+        if env.agents and (env.comm_mask != res.comm_mask[0]).any():
+            return fail("comm_mask", "communication masks differ")
+        if not env.agents:
+            ours = res.episodes[0][1]
+            for key, value in env.episode_metrics.items():
+                if np.abs(np.asarray(value, float) - np.asarray(ours[key], float)).max() > reward_tolerance:
+                    return fail("metrics", f"{key}: env.py {value}, engine {ours[key]}")
+    return steps, None, env.episode_metrics

@@ -1,0 +1,143 @@
+"""engine.py against env.py (the reference): same reset, same steps, same everything.
+
+The full check (200+ episodes per scenario and policy) is `python bench.py parity`; these tests are
+its fast subset. Each one plays env.py and the engine side by side with the same actions
+(engine.compare_episode) and asserts that not a single step differs: observations within 1e-5,
+rewards within 1e-9, the same acting agents, terminations, truncations, crashes, comm masks and
+episode metrics. Coverage checks make sure the compared episodes do contain what is hard to get
+right (collisions, MOBIL lane changes, intersection yields, arrivals), so a test cannot pass by
+never reaching the code it is meant to check.
+"""
+
+import numpy as np
+import pytest
+
+import engine as E
+import env as reference
+import policies
+
+SCENARIOS = ["highway", "intersection", "merge"]
+
+
+def play(scenario, seeds, policy_name, **overrides):
+    """compare_episode over seeds; returns (steps, divergences, what the engine went through)."""
+    engine = E.BatchedScenario(scenario, 1, **overrides)
+    policy = policies.make_policy(policy_name, scenario)
+    seen = dict(lane_change=False, yielding=False, collided=False, arrived=False)
+
+    def on_step(eng):
+        present = eng.I[0, :, E.PRESENT] == 1
+        hdv = present & (eng.I[0, :, E.KIND] == E.HDV)
+        seen["lane_change"] |= bool((eng.I[0, hdv, E.LANE] != eng.I[0, hdv, E.TARGET_LANE]).any())
+        seen["yielding"] |= bool(eng.I[0, hdv, E.YIELDING].any())
+
+    steps, divergences = 0, []
+    for seed in seeds:
+        n, divergence, metrics = E.compare_episode(scenario, seed, policy, engine=engine, on_step=on_step, **overrides)
+        steps += n
+        if divergence is not None:
+            divergences.append(divergence)
+        else:
+            seen["collided"] |= metrics["collided"]
+            seen["arrived"] |= metrics["arrived_all"]
+    return steps, divergences, seen
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS + ["highway-far"])
+def test_reset_is_env_reset(scenario):
+    """For a seed, the engine's own reset (env.py's _place_vehicles re-done draw by draw) gives
+    exactly the state env.py's reset gives: every vehicle, lane, target, DELTA and timer."""
+    engine = E.BatchedScenario(scenario, 1)
+    copy = E.BatchedScenario(scenario, 1)
+    for seed in range(10):
+        env = reference.make_env(scenario)
+        obs, _ = env.reset(seed=seed)
+        engine._start_episode(0, seed)
+        copy.load_state(0, env)
+        np.testing.assert_array_equal(engine.S[0], copy.S[0])
+        np.testing.assert_array_equal(engine.I[0], copy.I[0])
+        np.testing.assert_allclose(engine.obs[0], np.stack([obs[a] for a in env.possible_agents]), atol=1e-6)
+        np.testing.assert_array_equal(engine.comm[0], env.comm_mask)
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_random_actions_match_env(scenario):
+    """Uniform random actions (short episodes, many crashes): every step identical."""
+    steps, divergences, seen = play(scenario, range(100, 108), "random")
+    assert divergences == [], divergences
+    assert steps >= 30 and seen["collided"], "the episodes must contain collisions"
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_long_episodes_match_env(scenario):
+    """The privileged rule (episodes run to arrival) and always-SLOWER (to the step limit): the
+    long episodes where HDVs change lane (MOBIL) and yield at the intersection."""
+    steps, divergences, seen = play(scenario, range(200, 202), "rule")
+    more, divergences_slow, seen_slow = play(scenario, [300], "constant:SLOWER")
+    assert divergences + divergences_slow == [], divergences + divergences_slow
+    if scenario == "highway":
+        assert seen["lane_change"] or seen_slow["lane_change"], "no HDV lane change was compared"
+    if scenario == "intersection":  # seeds where an HDV yields to a CAV (found by searching 400..600)
+        _, divergences_idle, seen_idle = play(scenario, [431, 441], "constant:IDLE")
+        assert divergences_idle == [] and seen_idle["yielding"], divergences_idle or "no HDV yield was compared"
+    assert steps + more >= 20 and seen["arrived"], "the rule's episodes must reach arrival"
+
+
+@pytest.mark.parametrize("scenario, overrides", [
+    ("intersection", dict(version="v1")), ("merge", dict(version="v1")),
+    ("highway", dict(lidar_frame="world")), ("intersection", dict(n_cavs=8)),
+])
+def test_variants_match_env(scenario, overrides):
+    """make_env's overrides mean the same in the engine: v1 rewards and geometry, the world-frame
+    LiDAR, more CAVs."""
+    _, divergences, _ = play(scenario, range(3), "random", **overrides)
+    assert divergences == [], divergences
+
+
+def test_a_broken_engine_is_caught():
+    """The comparison can fail: an engine whose HDVs keep a different time headway diverges."""
+    engine = E.BatchedScenario("highway", 1)
+    engine.P[E.P_TIME_WANTED] += 0.5
+    policy = policies.make_policy("constant:SLOWER", "highway")
+    found = [E.compare_episode("highway", seed, policy, engine=engine)[1] for seed in range(3)]
+    assert any(d is not None and d.what in ("obs", "reward") for d in found)
+
+
+def test_finished_envs_reset_automatically():
+    """An env whose episode ends reports env.py's metrics and starts the next seed's episode at
+    once; the others go on untouched."""
+    engine = E.BatchedScenario("intersection", 3, seed=5)
+    engine.reset()
+    fresh = E.BatchedScenario("intersection", 1, seed=5)
+    ended = []
+    for _ in range(20):
+        res = engine.step(np.full((3, engine.n_agents), E.FASTER))
+        ended += res.episodes
+        if res.episodes:
+            b, metrics = res.episodes[0]
+            assert set(metrics) == {"arrived_all", "collided", "team_return", "agent_returns", "steps", "tail_steps"}
+            assert res.done[b] and res.active[b].all() and engine.step_count[b] == 0
+            k = engine._episodes_started - len(res.episodes)  # the seed index of the first new episode
+            fresh._start_episode(0, engine.episode_seed(k))
+            np.testing.assert_array_equal(res.obs[b], fresh.obs[0])
+            break
+    assert ended, "no episode ended in 20 steps of always-FASTER"
+
+
+def test_bad_input_is_a_clear_error():
+    with pytest.raises(ValueError, match="unknown scenario"):
+        E.BatchedScenario("roundabout", 2)
+    with pytest.raises(ValueError, match="unknown override"):
+        E.BatchedScenario("highway", 2, lanes=3)
+    with pytest.raises(ValueError, match="n_envs"):
+        E.BatchedScenario("highway", 0)
+    with pytest.raises(ValueError, match="n_cavs"):
+        E.BatchedScenario("merge", 2, n_cavs=9)
+    engine = E.BatchedScenario("merge", 2)
+    engine.reset()
+    with pytest.raises(ValueError, match="shape"):
+        engine.step(np.ones((2, 5), dtype=int))
+    with pytest.raises(ValueError, match="integers"):
+        engine.step(np.ones((2, 3)))
+    with pytest.raises(ValueError, match="0..4"):
+        engine.step(np.full((2, 3), 7))
