@@ -4,6 +4,8 @@
     python bench.py lidar   # one LiDAR pass: vectorised vs highway-env's LidarObservation, same state
     python bench.py model   # IntNet forward+backward agent-steps/s on a 200-step rollout batch
     python bench.py train   # training env steps/s (learning included) with 1 and 2 workers
+    python bench.py engine  # engine.py vs env.py env steps/s per core, random actions, B = 256
+    python bench.py parity  # engine.py vs env.py step by step: 200 episodes per scenario and policy
 
 Machines are shared and noisy: each figure is the median of several repeats, and only ratios
 measured in one run should be compared. These are benchmarks, not tests.
@@ -13,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -233,12 +236,74 @@ def bench_train(episodes: int, repeats: int, scenario: str = "highway") -> None:
     print(f"  2 workers / 1 worker: {results[2][0] / results[1][0]:.2f}x")
 
 
+# ---------------------------------------------------------------------------------- engine
+def bench_engine(n_steps: int, repeats: int, n_envs: int = 256) -> None:
+    """Env steps/s of engine.py (B envs in one process, one core) against env.py (one env), both
+    with uniform random actions and their resets included, measured side by side in this run."""
+    import engine
+    from env import SCENARIOS, make_env
+
+    print(f"env steps/s per core, random actions, resets included; median of {repeats}; "
+          f"env.py: {n_steps} steps, engine: B = {n_envs} envs x {max(n_steps // 10, 5)} steps")
+    print(f"{'scenario':<14}{'env.py':>10}{'engine':>12}{'ratio':>9}")
+    for scenario in SCENARIOS:
+        env = make_env(scenario)
+
+        def reference(rng, env=env):
+            env.step({a: int(rng.integers(5)) for a in env.agents})
+            return not env.agents
+
+        batched = engine.BatchedScenario(scenario, n_envs, seed=0)
+        batched.reset()
+        batched.step(np.ones((n_envs, batched.n_agents), dtype=np.int64))  # compile outside the timing
+
+        def run_engine(batched=batched):
+            rng = np.random.default_rng(0)
+            steps = max(n_steps // 10, 5)
+            start = time.perf_counter()
+            for _ in range(steps):
+                batched.step(rng.integers(0, 5, size=(n_envs, batched.n_agents)))
+            return steps * n_envs, time.perf_counter() - start
+
+        rate_ref = _median_rate(lambda: _steps_per_second(reference, lambda s: env.reset(seed=s), n_steps), repeats)
+        rate_engine = _median_rate(run_engine, repeats)
+        print(f"{scenario:<14}{rate_ref:>10.1f}{rate_engine:>12.1f}{rate_engine / rate_ref:>8.1f}x")
+
+
+def bench_parity(episodes: int, scenarios=None, policy_names=None) -> None:
+    """engine.compare_episode over `episodes` seeds per scenario and policy: env.py and the engine
+    stepped side by side with the same actions; every divergent episode is listed with its cause."""
+    import engine
+    import policies
+    from env import SCENARIOS
+
+    scenarios = scenarios or list(SCENARIOS)
+    policy_names = policy_names or ["random", "rule", "constant:SLOWER", "constant:IDLE", "constant:FASTER"]
+    print(f"engine.py vs env.py, {episodes} episodes (seeds 0..{episodes - 1}) per scenario and policy; "
+          "obs within 1e-5, rewards within 1e-9, flags, comm masks and metrics identical")
+    print(f"{'scenario':<14}{'policy':<18}{'episodes':>9}{'steps':>8}{'diverged':>10}")
+    for scenario in scenarios:
+        batched = engine.BatchedScenario(scenario, 1)
+        for name in policy_names:
+            policy = policies.make_policy(name, scenario)
+            steps, divergences = 0, []
+            for seed in range(episodes):
+                n, divergence, _ = engine.compare_episode(scenario, seed, policy, engine=batched)
+                steps += n
+                if divergence is not None:
+                    divergences.append(divergence)
+            print(f"{scenario:<14}{name:<18}{episodes:>9}{steps:>8}{len(divergences):>10}", flush=True)
+            for d in divergences:
+                print(f"    seed {d.seed}, step {d.step}: {d.what}: {d.detail}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=["env", "lidar", "model", "train"], help="what to benchmark")
+    parser.add_argument("what", choices=["env", "lidar", "model", "train", "engine", "parity"], help="what to benchmark")
     parser.add_argument("--repeats", type=int, default=5, help="repeats; the median is printed")
     parser.add_argument("--steps", type=int, default=300, help="env steps (env) or states (lidar) per repeat")
-    parser.add_argument("--episodes", type=int, default=400, help="training episodes per repeat (train)")
+    parser.add_argument("--episodes", type=int, default=400, help="training episodes per repeat (train), "
+                        "episodes per scenario and policy (parity, default 200)")
     args = parser.parse_args()
     if args.repeats < 1 or args.steps < 1 or args.episodes < 1:
         parser.error("--repeats, --steps and --episodes must be positive integers")
@@ -250,6 +315,10 @@ def main() -> None:
         bench_model(args.repeats)
     elif args.what == "train":
         bench_train(args.episodes, args.repeats)
+    elif args.what == "engine":
+        bench_engine(args.steps, args.repeats)
+    elif args.what == "parity":
+        bench_parity(args.episodes if "--episodes" in sys.argv else 200)
 
 
 if __name__ == "__main__":
