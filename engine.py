@@ -1373,6 +1373,9 @@ class BatchedScenario:
         self.team_return = np.zeros(B)
         self.obs = np.zeros((B, N, self.obs_dim), dtype=np.float32)
         self.comm = np.zeros((B, N, N), dtype=np.bool_)
+        self.episode_seeds = np.full(B, -1, dtype=np.int64)  # seed of each env's current episode (-1: loaded)
+        self.overrides = overrides
+        self._mirrors: dict = {}
 
     # ---- set-up ---------------------------------------------------------------------------
     def _build_parameters(self, core) -> None:
@@ -1486,6 +1489,7 @@ class BatchedScenario:
         first observations."""
         rng, _ = seeding.np_random(seed)
         self._clear(b)
+        self.episode_seeds[b] = seed
         args = (self.LP, self.LI, self.P, self.R, self.S, self.I, b, rng)
         code = int(self.Q[Q_CODE])
         if code == 0:
@@ -1583,6 +1587,44 @@ class BatchedScenario:
         self.road_steps[b] = getattr(core.road, "steps", 0)
         self.returns[b], self.team_return[b] = 0.0, 0.0
         comm_mask(self.Q, self.S, b, self.cav_slot, self.active, self.comm)
+
+    def mirror(self, b: int):
+        """An env.py env (CAVParallelEnv) holding env b's current state, for code that reads
+        highway-env objects (rules.py's privileged policies, rendering): reset with the episode's
+        seed (the same vehicles, reset parity) and then overwritten with the engine's state."""
+        if self.episode_seeds[b] < 0:
+            raise ValueError("mirror() needs an episode started by the engine's own reset")
+        env, seed, vehicles = self._mirrors.get(b, (None, None, None))
+        if env is None:
+            env = reference.make_env(self.scenario, **self.overrides)
+        if seed != self.episode_seeds[b]:
+            env.reset(seed=int(self.episode_seeds[b]))
+            vehicles = list(env.core.road.vehicles)
+            self._mirrors[b] = (env, int(self.episode_seeds[b]), vehicles)
+        lane_keys, road_keys = list(self.lane_ids), list(self.roads)
+        network, core = env.core.road.network, env.core
+        for v, vehicle in enumerate(vehicles):
+            S, I = self.S[b, v], self.I[b, v]
+            vehicle.position = np.array([S[X], S[Y]])
+            vehicle.heading, vehicle.speed, vehicle.target_speed = float(S[HEADING]), float(S[SPEED]), float(S[TARGET_SPEED])
+            vehicle.lane_index, vehicle.target_lane_index = lane_keys[I[LANE]], lane_keys[I[TARGET_LANE]]
+            vehicle.lane = network.get_lane(vehicle.lane_index)
+            vehicle.crashed = bool(I[CRASHED])
+            vehicle.action = {"steering": float(S[STEERING]), "acceleration": float(S[ACCELERATION])}
+            vehicle.route = None if I[ROUTE_LEN] < 0 else [
+                (*road_keys[I[ROUTE + 2 * k]], None if I[ROUTE + 2 * k + 1] < 0 else int(I[ROUTE + 2 * k + 1]))
+                for k in range(I[ROUTE_LEN])]
+            if I[KIND] == CAV:
+                vehicle.speed_index = int(I[SPEED_INDEX])
+            else:
+                vehicle.timer, vehicle.DELTA = float(S[TIMER]), float(S[DELTA])
+                vehicle.is_yielding, vehicle.yield_timer = bool(I[YIELDING]), int(I[YIELD_TIMER])
+        core.road.vehicles = [vehicle for v, vehicle in enumerate(vehicles) if self.I[b, v, PRESENT]]
+        core.active, core.arrived = self.active[b].copy(), self.arrived[b].copy()
+        core.step_count = int(self.step_count[b])
+        env.agents = [a for k, a in enumerate(env.possible_agents) if self.active[b, k]]
+        env.comm_mask = self.comm[b].copy()
+        return env
 
     # ---- one step of every env ----------------------------------------------------------------
     def step(self, actions) -> StepResult:
@@ -1709,3 +1751,92 @@ def compare_episode(scenario: str, seed: int, policy, engine: "BatchedScenario |
                 if np.abs(np.asarray(value, float) - np.asarray(ours[key], float)).max() > reward_tolerance:
                     return fail("metrics", f"{key}: env.py {value}, engine {ours[key]}")
     return steps, None, env.episode_metrics
+
+
+# --------------------------------------------------------------------------------------------
+# The same batched interface over B env.py envs (train.py --backend highway-env, evaluate.py).
+# --------------------------------------------------------------------------------------------
+class EnvPyBatch:
+    """B env.py (highway-env) envs behind BatchedScenario's interface: reset() -> (B,N,O) obs,
+    step((B,N) actions) -> StepResult, automatic resets with `episode_seed(k)`. It steps the
+    envs one after another in this process: the reference simulator, for checks, for rendering
+    and for evaluation on highway-env itself."""
+
+    def __init__(self, scenario: str, n_envs: int, seed: int | None = 0, episode_seed=None, **overrides):
+        if not isinstance(n_envs, (int, np.integer)) or isinstance(n_envs, bool) or n_envs < 1:
+            raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
+        self.envs = [reference.make_env(scenario, **overrides) for _ in range(n_envs)]
+        self.scenario, self.n_envs = scenario, int(n_envs)
+        self.agents = list(self.envs[0].possible_agents)
+        self.n_agents = len(self.agents)
+        self.obs_dim = len(reference.observation_layout(scenario))
+        self.config = dict(self.envs[0].core.config)
+        self.episode_seed = episode_seed or (lambda k: int(np.random.SeedSequence([0 if seed is None else seed, k]).generate_state(1)[0]))
+        self._episodes_started = 0
+        B, N = self.n_envs, self.n_agents
+        self.obs = np.zeros((B, N, self.obs_dim), dtype=np.float32)
+        self.active = np.zeros((B, N), dtype=np.bool_)
+        self.comm = np.zeros((B, N, N), dtype=np.bool_)
+
+    def _next_seed(self) -> int:
+        seed = self.episode_seed(self._episodes_started)
+        self._episodes_started += 1
+        return seed
+
+    def _start_episode(self, b: int, seed: int) -> None:
+        obs, _ = self.envs[b].reset(seed=seed)
+        self.obs[b] = np.stack([obs[a] for a in self.agents])
+        self.active[b] = True
+        self.comm[b] = self.envs[b].comm_mask
+
+    def reset(self, seeds=None) -> np.ndarray:
+        if seeds is not None and len(seeds) != self.n_envs:
+            raise ValueError(f"reset(seeds=...) needs {self.n_envs} seeds, got {len(seeds)}")
+        for b in range(self.n_envs):
+            self._start_episode(b, int(seeds[b]) if seeds is not None else self._next_seed())
+        return self.obs.copy()
+
+    def step(self, actions) -> StepResult:
+        actions = np.asarray(actions)
+        B, N = self.n_envs, self.n_agents
+        if actions.shape != (B, N):
+            raise ValueError(f"actions must have shape (n_envs, n_agents) = {(B, N)}, got {actions.shape}")
+        if not np.issubdtype(actions.dtype, np.integer):
+            raise ValueError(f"actions must be integers 0..4 {ACTIONS}, got dtype {actions.dtype}")
+        final_obs = np.zeros_like(self.obs)
+        rewards, team = np.zeros((B, N)), np.zeros(B)
+        acting, crashed, arrived = (np.zeros((B, N), dtype=np.bool_) for _ in range(3))
+        terminated, truncated = np.zeros(B, dtype=np.bool_), np.zeros(B, dtype=np.bool_)
+        tail_steps, tail_reward, episodes = np.zeros(B, dtype=np.int64), 0.0, []
+        for b, env in enumerate(self.envs):
+            core = env.core
+            acting[b] = [a in env.agents for a in self.agents]
+            obs, _, _, _, infos = env.step({a: int(actions[b, i]) for i, a in enumerate(self.agents) if acting[b, i]})
+            for i, a in enumerate(self.agents):
+                if a in obs:
+                    final_obs[b, i] = obs[a]
+            info = next(iter(infos.values()))
+            rewards[b], team[b] = core.agent_rewards, info["team_reward"]
+            crashed[b], arrived[b] = core.crashed_now, core.arrived_now
+            terminated[b], truncated[b] = core._is_terminated(), core._is_truncated()
+            tail_steps[b] = info["tail_steps"]
+            tail_reward = core.arrived_reward() if core.config["version"] != "v1" else 0.0
+            self.obs[b], self.active[b], self.comm[b] = final_obs[b], env.active_mask, env.comm_mask
+            if not env.agents:
+                episodes.append((b, dict(env.episode_metrics)))
+                self._start_episode(b, self._next_seed())
+        return StepResult(
+            obs=self.obs.copy(), final_obs=final_obs, rewards=rewards, team_reward=team, acting=acting,
+            crashed=crashed, arrived=arrived, terminated=terminated, truncated=truncated,
+            done=terminated | truncated, tail_steps=tail_steps, tail_reward=tail_reward, active=self.active.copy(),
+            comm_mask=self.comm.copy(), episodes=episodes)
+
+
+BACKENDS = {"engine": BatchedScenario, "highway-env": EnvPyBatch}
+
+
+def make_batch(backend: str, scenario: str, n_envs: int, seed: int | None = 0, episode_seed=None, **overrides):
+    """B envs of a scenario on a backend: "engine" (this file, compiled) or "highway-env" (env.py)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; valid: {sorted(BACKENDS)}")
+    return BACKENDS[backend](scenario, n_envs, seed=seed, episode_seed=episode_seed, **overrides)
