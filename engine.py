@@ -1374,6 +1374,7 @@ class BatchedScenario:
         self.obs = np.zeros((B, N, self.obs_dim), dtype=np.float32)
         self.comm = np.zeros((B, N, N), dtype=np.bool_)
         self.episode_seeds = np.full(B, -1, dtype=np.int64)  # seed of each env's current episode (-1: loaded)
+        self.episode_index = np.full(B, -1, dtype=np.int64)  # its number k (seed = episode_seed(k))
         self.overrides = overrides
         self._mirrors: dict = {}
 
@@ -1517,13 +1518,27 @@ class BatchedScenario:
         if seeds is not None and len(seeds) != self.n_envs:
             raise ValueError(f"reset(seeds=...) needs {self.n_envs} seeds, got {len(seeds)}")
         for b in range(self.n_envs):
-            self._start_episode(b, int(seeds[b]) if seeds is not None else self._next_seed())
+            if seeds is None:
+                self._next_episode(b)
+            else:
+                self._start_episode(b, int(seeds[b]))
         return self.obs.copy()
 
-    def _next_seed(self) -> int:
-        seed = self.episode_seed(self._episodes_started)
+    def _next_episode(self, b: int) -> None:
+        """Start the next episode (number k, seed episode_seed(k)) in env b."""
+        k = self._episodes_started
         self._episodes_started += 1
-        return seed
+        self.episode_index[b] = k
+        self._start_episode(b, self.episode_seed(k))
+
+    def restart(self, episode_indices, episodes_started: int) -> np.ndarray:
+        """Start episode number episode_indices[b] in env b and continue counting from
+        episodes_started (train.py --resume: the run goes on exactly where its checkpoint was)."""
+        for b, k in enumerate(episode_indices):
+            self.episode_index[b] = int(k)
+            self._start_episode(b, self.episode_seed(int(k)))
+        self._episodes_started = int(episodes_started)
+        return self.obs.copy()
 
     def _write_route(self, b: int, v: int, route) -> None:
         if route is None:
@@ -1627,10 +1642,15 @@ class BatchedScenario:
         return env
 
     # ---- one step of every env ----------------------------------------------------------------
-    def step(self, actions) -> StepResult:
-        """Step all B envs with (B, N) actions; finished envs reset automatically (see StepResult)."""
+    def step(self, actions, running=None) -> StepResult:
+        """Step the B envs with (B, N) actions; finished envs reset automatically (see StepResult).
+        running (B,) bool, optional: only these envs step (the others keep their state and
+        report nothing: acting all False, done False)."""
         actions = np.asarray(actions)
         B, N = self.n_envs, self.n_agents
+        running = np.ones(B, dtype=np.bool_) if running is None else np.asarray(running, dtype=np.bool_)
+        if running.shape != (B,):
+            raise ValueError(f"running must have shape (n_envs,) = {(B,)}, got {running.shape}")
         if actions.shape != (B, N):
             raise ValueError(f"actions must have shape (n_envs, n_agents) = {(B, N)}, got {actions.shape}")
         if not np.issubdtype(actions.dtype, np.integer):
@@ -1638,7 +1658,6 @@ class BatchedScenario:
         if (actions[self.active] < 0).any() or (actions[self.active] > 4).any():
             raise ValueError(f"actions of active CAVs must be in 0..4 {ACTIONS}")
         actions = np.where(self.active, actions, IDLE).astype(np.int64)
-        running = np.ones(B, dtype=np.bool_)
         simulate(self.LP, self.LI, self.RI, self.NODE_OUT, self.P, self.S, self.I, self.road_steps, actions,
                  self.cav_slot, running)
         rewards = np.zeros((B, N))
@@ -1648,13 +1667,13 @@ class BatchedScenario:
                     self.step_count, self.cav_slot, self.active, self.arrived, self.dest_x, self.exit_road,
                     self.target_x, self.target_y, self.start_remaining, self.turn, self.obs, rewards, acting,
                     crashed, arrived, terminated, truncated, self.comm)
-        team = rewards.mean(axis=1)
+        team = np.where(running, rewards.mean(axis=1), 0.0)
         self.returns += rewards
         self.team_return += team
-        done = terminated | truncated
+        done = (terminated | truncated) & running
         tail_reward = float(arrived_reward(self.Q)) if self.Q[Q_V2] else 0.0
         all_arrived = self.arrived.all(axis=1)
-        tail_steps = np.where(all_arrived & (self.Q[Q_V2] > 0), self.config["max_steps"] - self.step_count, 0)
+        tail_steps = np.where(done & all_arrived & (self.Q[Q_V2] > 0), self.config["max_steps"] - self.step_count, 0)
         final_obs = self.obs.copy()
         episodes = []
         for b in np.flatnonzero(done):
@@ -1667,7 +1686,7 @@ class BatchedScenario:
                 "steps": int(self.step_count[b]),
                 "tail_steps": int(tail_steps[b]),
             }))
-            self._start_episode(b, self._next_seed())
+            self._next_episode(b)
         return StepResult(
             obs=self.obs.copy(), final_obs=final_obs, rewards=rewards, team_reward=team, acting=acting,
             crashed=crashed, arrived=arrived, terminated=terminated, truncated=truncated, done=done,
@@ -1774,14 +1793,13 @@ class EnvPyBatch:
         self.episode_seed = episode_seed or (lambda k: int(np.random.SeedSequence([0 if seed is None else seed, k]).generate_state(1)[0]))
         self._episodes_started = 0
         B, N = self.n_envs, self.n_agents
+        self.episode_index = np.full(B, -1, dtype=np.int64)
         self.obs = np.zeros((B, N, self.obs_dim), dtype=np.float32)
         self.active = np.zeros((B, N), dtype=np.bool_)
         self.comm = np.zeros((B, N, N), dtype=np.bool_)
 
-    def _next_seed(self) -> int:
-        seed = self.episode_seed(self._episodes_started)
-        self._episodes_started += 1
-        return seed
+    _next_episode = BatchedScenario._next_episode
+    restart = BatchedScenario.restart
 
     def _start_episode(self, b: int, seed: int) -> None:
         obs, _ = self.envs[b].reset(seed=seed)
@@ -1793,12 +1811,18 @@ class EnvPyBatch:
         if seeds is not None and len(seeds) != self.n_envs:
             raise ValueError(f"reset(seeds=...) needs {self.n_envs} seeds, got {len(seeds)}")
         for b in range(self.n_envs):
-            self._start_episode(b, int(seeds[b]) if seeds is not None else self._next_seed())
+            if seeds is None:
+                self._next_episode(b)
+            else:
+                self._start_episode(b, int(seeds[b]))
         return self.obs.copy()
 
-    def step(self, actions) -> StepResult:
+    def step(self, actions, running=None) -> StepResult:
         actions = np.asarray(actions)
         B, N = self.n_envs, self.n_agents
+        running = np.ones(B, dtype=np.bool_) if running is None else np.asarray(running, dtype=np.bool_)
+        if running.shape != (B,):
+            raise ValueError(f"running must have shape (n_envs,) = {(B,)}, got {running.shape}")
         if actions.shape != (B, N):
             raise ValueError(f"actions must have shape (n_envs, n_agents) = {(B, N)}, got {actions.shape}")
         if not np.issubdtype(actions.dtype, np.integer):
@@ -1809,6 +1833,8 @@ class EnvPyBatch:
         terminated, truncated = np.zeros(B, dtype=np.bool_), np.zeros(B, dtype=np.bool_)
         tail_steps, tail_reward, episodes = np.zeros(B, dtype=np.int64), 0.0, []
         for b, env in enumerate(self.envs):
+            if not running[b]:
+                continue
             core = env.core
             acting[b] = [a in env.agents for a in self.agents]
             obs, _, _, _, infos = env.step({a: int(actions[b, i]) for i, a in enumerate(self.agents) if acting[b, i]})
@@ -1824,7 +1850,7 @@ class EnvPyBatch:
             self.obs[b], self.active[b], self.comm[b] = final_obs[b], env.active_mask, env.comm_mask
             if not env.agents:
                 episodes.append((b, dict(env.episode_metrics)))
-                self._start_episode(b, self._next_seed())
+                self._next_episode(b)
         return StepResult(
             obs=self.obs.copy(), final_obs=final_obs, rewards=rewards, team_reward=team, acting=acting,
             crashed=crashed, arrived=arrived, terminated=terminated, truncated=truncated,
@@ -1840,3 +1866,90 @@ def make_batch(backend: str, scenario: str, n_envs: int, seed: int | None = 0, e
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid: {sorted(BACKENDS)}")
     return BACKENDS[backend](scenario, n_envs, seed=seed, episode_seed=episode_seed, **overrides)
+
+
+class EngineParallelEnv:
+    """One engine env behind env.py's PettingZoo ParallelEnv interface (make_env's): reset(seed),
+    step({agent: action}) with the same observations, rewards, flags, infos, comm_mask,
+    active_mask and episode_metrics as env.py, so code written for env.py (train.run_episode,
+    evaluate.py, policies.py) runs on the engine unchanged. `core` is a mirror() of the state in
+    highway-env objects (rules.py's privileged policies read it); rendering needs env.make_env."""
+
+    metadata = {"name": "intnet_cav_engine_v0", "render_modes": [], "is_parallelizable": True}
+
+    def __init__(self, scenario: str, seed: int | None = None, **overrides):
+        self.engine = BatchedScenario(scenario, 1, seed=seed, **overrides)
+        self.scenario = scenario
+        self.possible_agents = [f"cav_{i}" for i in range(self.engine.n_agents)]
+        self.agents: list = []
+        self._space = self.engine.template.observation_space(self.possible_agents[0])
+        self._next_seed = seed
+        self.comm_mask = np.zeros((self.engine.n_agents,) * 2, dtype=bool)
+        self.episode_metrics = None
+
+    def observation_space(self, agent: str):
+        return self._space
+
+    def action_space(self, agent: str):
+        return self.engine.template.action_space(agent)
+
+    @property
+    def active_mask(self) -> np.ndarray:
+        return self.engine.active[0].copy()
+
+    @property
+    def core(self):
+        return self.mirror().core
+
+    def mirror(self):
+        return self.engine.mirror(0)
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is None:
+            seed, self._next_seed = (self._next_seed if self._next_seed is not None else np.random.SeedSequence().entropy % 2**31), None
+        self.engine._start_episode(0, int(seed))
+        self.agents = list(self.possible_agents)
+        self.comm_mask = self.engine.comm[0].copy()
+        self.episode_metrics = None
+        return {a: self.engine.obs[0, i].copy() for i, a in enumerate(self.agents)}, {a: {} for a in self.agents}
+
+    def step(self, actions: dict):
+        if not self.agents:
+            raise ValueError("step() called on a finished episode; call reset() first")
+        unknown, missing = set(actions) - set(self.agents), set(self.agents) - set(actions)
+        if unknown or missing:
+            raise ValueError(f"actions must be given for exactly the active agents {self.agents}; "
+                             f"unknown {sorted(unknown)}, missing {sorted(missing)}")
+        joint = np.full((1, len(self.possible_agents)), IDLE, dtype=np.int64)
+        for i, a in enumerate(self.possible_agents):
+            if a in actions:
+                action = actions[a]
+                if not (isinstance(action, (int, np.integer)) and 0 <= int(action) < 5):
+                    raise ValueError(f"action {action!r} for {a} is out of range; valid: integers 0..4 {ACTIONS}")
+                joint[0, i] = int(action)
+        engine = self.engine
+        res = engine.step(joint)
+        acting = [a for i, a in enumerate(self.possible_agents) if res.acting[0, i]]
+        index = {a: i for i, a in enumerate(self.possible_agents)}
+        done = bool(res.done[0])
+        observations = {a: res.final_obs[0, index[a]].copy() for a in acting}
+        rewards = {a: float(res.rewards[0, index[a]]) for a in acting}
+        terminations = {a: bool(res.terminated[0] or res.arrived[0, index[a]]) for a in acting}
+        truncations = {a: bool(res.truncated[0] and not terminations[a]) for a in acting}
+        crashed = res.crashed[0] if done else engine.I[0, engine.cav_slot[0], CRASHED] == 1
+        infos = {a: {"team_reward": float(res.team_reward[0]), "arrived": bool(res.arrived[0, index[a]]),
+                     "crashed": bool(crashed[index[a]]), "cav_rewards": res.rewards[0].astype(np.float32),
+                     "tail_steps": int(res.tail_steps[0]), "tail_reward": res.tail_reward if res.tail_steps[0] else 0.0}
+                 for a in acting}
+        self.agents = [a for a in acting if not (terminations[a] or truncations[a])]
+        if done:  # (the engine has already started its next episode; reset() replaces it)
+            self.episode_metrics = dict(res.episodes[0][1])
+            for a in acting:
+                infos[a]["episode"] = dict(self.episode_metrics)
+            self.comm_mask = np.zeros_like(self.comm_mask)
+        else:
+            self.comm_mask = res.comm_mask[0].copy()
+        return observations, rewards, terminations, truncations, infos
+
+    def close(self):
+        pass
