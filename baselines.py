@@ -17,6 +17,10 @@ Choices (one line each; the README lists them):
   - MAGIC follows its shipped setting closest to Table V (train_pp_hard.sh): one learned graph used by both
     rounds, GAT encoder for the scheduler, normalised attention, message decoder. Self loops are always on
     (Eq. 5; pp_hard learns them instead), and its lrate 3e-4 / detach_gap 10 are not used (Table V, full BPTT).
+  - A V2V channel (channel.py, cfg.channel_*, off by default) sits between each method's graph and what reads
+    the messages (CommNet/IC3Net's mean, MAGIC's GATs): the same drops and ages for every method; No-Comm
+    sends nothing (0 bytes) and has no channel. out.adjacency stays the graph that was sent, out.delivered
+    the links that arrived.
   - Rewards follow the reference defaults: CommNet team (IC3Net code mean_ratio 1), IC3Net individual
     (--ic3net sets mean_ratio 0), MAGIC individual (its main.py default mean_ratio 0), No-Comm team (as IntNet,
     so that only communication differs).
@@ -30,6 +34,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+import channel
 from intnet import (  # the shared pieces: one encoder, one GAT, one scheduler, one set of helpers
     CommScheduler,
     GATLayer,
@@ -59,10 +64,14 @@ class NoComm(nn.Module):
     shares intnet.ObservationEncoder and intnet.PolicyValueHeads (on h alone: a Linear on cat(h, 0)
     is a Linear on h). Each agent's outputs depend on its own observations only.
     reward_type "team", as IntNet, so that the comparison isolates communication.
-    State {"h", "c"}; draws {"action"}; adjacency [] (no round).
+    State {"h", "c"}; draws {"action"}; adjacency [] (no round). Sends nothing, so no V2V channel applies.
     """
 
     reward_type = "team"
+
+    def payload_layout(self) -> list:
+        """No-Comm sends nothing: 0 bytes (channel.py)."""
+        return []
 
     def __init__(self, obs_dim: int, n_actions: int, cfg: Optional[IntNetConfig] = None):
         super().__init__()
@@ -93,7 +102,7 @@ class CommNet(nn.Module):
     Shares intnet.ObservationEncoder (its Linear is CommNet's encoder r, its LSTMCell the module f),
     intnet.PolicyValueHeads on h, intnet.comm_range_graph and intnet.masked_mean_messages.
     reward_type "team": CommNet averages rewards over agents (IC3Net code, mean_ratio 1).
-    State {"h", "c"}; draws {"action"}; adjacency: one graph per pass.
+    State {"h", "c"} (+ "channel_*"); draws {"action"} (+ "channel_u"); adjacency: one graph per pass.
     """
 
     reward_type = "team"
@@ -107,27 +116,37 @@ class CommNet(nn.Module):
         self.heads = PolicyValueHeads(D, n_actions)
         # C_k of CommNet; no bias, so an agent that hears nobody gets exactly enc(o_i) as input
         self.comm_maps = nn.ModuleList(nn.Linear(D, D, bias=False) for _ in range(self.cfg.comm_passes))
+        self.channel = channel.make_channel(self.cfg, channel.payload_parts(self.payload_layout()))
+
+    def payload_layout(self) -> list:
+        """What one agent sends per step: its hidden state in each pass (channel.py)."""
+        return [(f"pass {k}", k - 1, {f"pass{k}_message": self.cfg.enc_hid_size}) for k in range(1, len(self.comm_maps) + 1)]
 
     def initial_state(self, batch_size: int, n_agents: int) -> dict:
-        return _lstm_state(batch_size, n_agents, self.cfg.enc_hid_size)
+        return {**_lstm_state(batch_size, n_agents, self.cfg.enc_hid_size), **self.channel.initial_state(batch_size, n_agents)}
 
-    def _communicate(self, obs: Tensor, h: Tensor, c: Tensor, graph: Tensor):
-        """K passes of CommNet over `graph` (B, N, N): returns the new (h, c)."""
+    def _communicate(self, obs: Tensor, h: Tensor, c: Tensor, graph: Tensor, relay: Optional[channel.Relay] = None):
+        """K passes of CommNet over `graph` (B, N, N), the delivered graph with a channel: the new (h, c)."""
         x = self.encoder.embed(obs)
-        for comm_map in self.comm_maps:                        # loop over passes, not agents
-            received = masked_mean_messages(h, graph)          # (B, N, D): mean of the others' h_j
+        for k, comm_map in enumerate(self.comm_maps, start=1):  # loop over passes, not agents
+            sent = channel.value(relay, f"pass{k}_message", h)  # h_j as the links deliver it (d steps old)
+            received = masked_mean_messages(sent, graph)       # (B, N, D): mean of the others' h_j
             h, c = self.encoder.recur(x + comm_map(received), h, c)
         return h, c
 
     def forward(self, obs: Tensor, state: dict, comm_mask: Tensor, active: Tensor,
                 draws: Optional[dict] = None, greedy: bool = False):
         graph = comm_range_graph(comm_mask, active)
-        h, c = self._communicate(obs, state["h"], state["c"], graph)
+        relay = self.channel.begin(state, active, draws)       # V2V channel (None when off)
+        delivered = channel.deliver(relay, graph)
+        h, c = self._communicate(obs, state["h"], state["c"], delivered, relay)
         logits, value = self.heads(h)
         action, log_prob, entropy, probs = sample_categorical(logits, replayed(draws, "action"), greedy)
+        new_state, new_draws = channel.finish(relay, {"h": h, "c": c}, {"action": action})
         out = StepOutput(action=action, log_prob=log_prob, entropy=entropy, probs=probs, value=value,
-                         adjacency=[graph] * len(self.comm_maps), draws={"action": action})
-        return out, {"h": h, "c": c}
+                         adjacency=[graph] * len(self.comm_maps), draws=new_draws,
+                         delivered=None if relay is None else [delivered] * len(self.comm_maps))
+        return out, new_state
 
 
 class IC3Net(CommNet):
@@ -138,7 +157,8 @@ class IC3Net(CommNet):
     gate chosen at t governs communication at t+1 (all closed at t = 0, kept in the state); a closed
     gate stops the agent both sending and receiving, so the link i <- j needs both gates open.
     Shares everything of CommNet above. reward_type "individual" (IC3Net's --ic3net sets mean_ratio 0).
-    State {"h", "c", "gate": (B, N) long}; draws {"action", "gate"}; adjacency: one graph per pass.
+    State {"h", "c", "gate": (B, N) long} (+ "channel_*"); draws {"action", "gate"} (+ "channel_u");
+    adjacency: one graph per pass. The gate costs no bytes: a closed gate is silence (channel.py choice 7).
     """
 
     reward_type = "individual"
@@ -156,15 +176,18 @@ class IC3Net(CommNet):
                 draws: Optional[dict] = None, greedy: bool = False):
         open_gate = state["gate"].to(torch.float32)            # chosen at t-1, used now
         graph = comm_range_graph(comm_mask, active) * open_gate[..., :, None] * open_gate[..., None, :]
-        h, c = self._communicate(obs, state["h"], state["c"], graph)
+        relay = self.channel.begin(state, active, draws)       # V2V channel (None when off)
+        delivered = channel.deliver(relay, graph)
+        h, c = self._communicate(obs, state["h"], state["c"], delivered, relay)
         logits, value = self.heads(h)
         action, log_prob, entropy, probs = sample_categorical(logits, replayed(draws, "action"), greedy)
         gate, gate_log_prob, gate_entropy, _ = sample_categorical(
             self.gate_head(h), replayed(draws, "gate"), greedy)
+        new_state, new_draws = channel.finish(relay, {"h": h, "c": c, "gate": gate}, {"action": action, "gate": gate})
         out = StepOutput(action=action, log_prob=log_prob + gate_log_prob, entropy=entropy + gate_entropy,
-                         probs=probs, value=value, adjacency=[graph] * len(self.comm_maps),
-                         draws={"action": action, "gate": gate})
-        return out, {"h": h, "c": c, "gate": gate}
+                         probs=probs, value=value, adjacency=[graph] * len(self.comm_maps), draws=new_draws,
+                         delivered=None if relay is None else [delivered] * len(self.comm_maps))
+        return out, new_state
 
 
 class MAGIC(nn.Module):
@@ -179,7 +202,8 @@ class MAGIC(nn.Module):
     IntNet uses (not copies); IntNet adds the fingerprints, the intentions and a second sub-scheduler.
     Shares intnet.ObservationEncoder, intnet.PolicyValueHeads, the masks and the sampling helpers.
     reward_type "individual": MAGIC's main.py default mean_ratio = 0 (no shipped script changes it).
-    State {"h", "c"}; draws {"action", "gumbel_1"} (no "gumbel_1" without scheduler); adjacency [G, G].
+    State {"h", "c"} (+ "channel_*"); draws {"action", "gumbel_1"} (no "gumbel_1" without scheduler;
+    + "channel_u"); adjacency [G, G].
     """
 
     reward_type = "individual"
@@ -196,9 +220,15 @@ class MAGIC(nn.Module):
         self.round2 = GATLayer(cfg.gat_num_heads * cfg.gat_hid_size, D, cfg.gat_num_heads_out, average=True)
         self.message_decoder = nn.Linear(D, D)
         self.heads = PolicyValueHeads(2 * D, n_actions)
+        self.channel = channel.make_channel(cfg, channel.payload_parts(self.payload_layout()))
+
+    def payload_layout(self) -> list:
+        """What one agent sends per step: its message (round 1) and its round-1 output (round 2) (channel.py)."""
+        return [("round 1", 0, {"message": self.cfg.enc_hid_size}),
+                ("round 2", 1, {"round1_out": self.cfg.gat_num_heads * self.cfg.gat_hid_size})]
 
     def initial_state(self, batch_size: int, n_agents: int) -> dict:
-        return _lstm_state(batch_size, n_agents, self.cfg.enc_hid_size)
+        return {**_lstm_state(batch_size, n_agents, self.cfg.enc_hid_size), **self.channel.initial_state(batch_size, n_agents)}
 
     def forward(self, obs: Tensor, state: dict, comm_mask: Tensor, active: Tensor,
                 draws: Optional[dict] = None, greedy: bool = False):
@@ -209,12 +239,16 @@ class MAGIC(nn.Module):
             (graph,), new_draws = self.scheduler(h, allowed, draws, greedy)
         else:  # MAGIC's first_graph_complete, restricted to what is in range
             graph, new_draws = allowed, {}
-        comm = F.elu(self.round1(h, graph)[0])
-        comm = self.round2(comm, graph)[0]
+        relay = self.channel.begin(state, active, draws)       # V2V channel (None when off)
+        delivered = channel.deliver(relay, graph)
+        comm = F.elu(self.round1(h, delivered, channel.senders(relay, {"message": h}))[0])
+        comm = self.round2(comm, delivered, channel.senders(relay, {"round1_out": comm}))[0]
         comm = self.message_decoder(comm) * active[..., None].to(comm.dtype)  # nothing reaches inactive agents
         logits, value = self.heads(torch.cat([h, comm], dim=-1))
         action, log_prob, entropy, probs = sample_categorical(logits, replayed(draws, "action"), greedy)
         new_draws["action"] = action
+        new_state, new_draws = channel.finish(relay, {"h": h, "c": c}, new_draws)
         out = StepOutput(action=action, log_prob=log_prob, entropy=entropy, probs=probs, value=value,
-                         adjacency=[graph.detach(), graph.detach()], draws=new_draws)
-        return out, {"h": h, "c": c}
+                         adjacency=[graph.detach(), graph.detach()], draws=new_draws,
+                         delivered=None if relay is None else [delivered.detach(), delivered.detach()])
+        return out, new_state

@@ -3,6 +3,7 @@
     python evaluate.py                      # every run under runs/ -> results/
     python evaluate.py --runs runs/intersection__intnet__0 --render
     python evaluate.py --greedy             # argmax actions and gates instead of sampling
+    python evaluate.py --runs results/runs --only 'merge__*' --channel-sweep   # V2V channel robustness figure
 
 What it does, top to bottom:
   1. finds every run folder (config.json + checkpoint.pt) under --runs;
@@ -16,9 +17,14 @@ What it does, top to bottom:
        table3_scheduler.{md,csv}  Table III: graph density and success, with/without scheduler
        fig8_horizon.{md,csv}      Fig. 8: success vs prediction horizon H (lane merging)
        runs.csv                   every evaluated run with its metrics and training budget
+     Runs trained under a V2V channel (channel.py) are listed in runs.csv only; the tables hold
+     runs trained on the paper's lossless links. --channel-loss/--channel-delay evaluate every run
+     under a channel instead (cached per channel) into runs_ch-<channel>.csv, tables untouched;
   4. plots (PNG): fig4_team_reward, fig5_success (learning curves, mean +/- std over seeds),
      fig6b_collision_vs_cavs, fig7_comm_heatmaps, fig8_horizon;
-  5. --render: a GIF of one evaluation episode per selected run, communication links drawn.
+  5. --render: a GIF of one evaluation episode per selected run, communication links drawn;
+  6. --channel-sweep: every selected run over a grid of packet loss p x delay d (channel.py), on
+     the same test seeds, without retraining -> fig_channel_robustness.{png,csv,md}.
 
 Metrics (per test episode, from env.episode_metrics):
   arrival (success) rate  % of episodes in which every CAV reached its destination;
@@ -28,6 +34,9 @@ Metrics (per test episode, from env.episode_metrics):
                           steps and communication rounds; a possible link is an ordered pair
                           (i, j), i != j, of active CAVs within the 60 m comm range. 1.0 = every
                           agent hears every in-range agent; undefined (-) for No-Comm.
+  bytes                   payload bytes one agent sends per step (every round, float32) and the
+                          fleet's bytes per step: one packet per directed link of the graph sent
+                          (channel.py choice 7); 0 for No-Comm.
 The std is the sample std (ddof=1) over seeds; a single seed shows no std.
 """
 
@@ -54,7 +63,10 @@ SCENARIO_LABEL = {"highway": "Highway", "intersection": "Intersection", "merge":
                   "highway-far": "Highway 1000 m (variant)"}
 TABLE2_CAVS = [2, 4, 6, 8, 10]
 FIG8_HORIZONS = [1, 2, 3, 4, 5, 6]
-EVAL_FORMAT = 3  # cached evaluations of an older format are recomputed (3: v1 individual-reward critics judged on v1 rewards)
+EVAL_FORMAT = 4  # cached evaluations of an older format are recomputed (3: v1 individual-reward critics judged on
+# v1 rewards; 4: bytes and links delivered)
+SWEEP_LOSSES = "0,0.1,0.2,0.3,0.5,1"  # issue 14's grid of packet loss p (+ 1: nothing received) ...
+SWEEP_DELAYS = "0,1,2"              # ... and delay d (steps)
 
 
 @dataclass
@@ -97,6 +109,37 @@ class Args:
     """CAV count for --method (default: the scenario's)"""
     gamma: float = 0.9
     """discount of the discounted team return reported beside the team return (Table V)"""
+    channel_loss: float = 0.0
+    """evaluate every run under a V2V channel (channel.py) with this packet loss p in [0, 1] (default: lossless, as
+    trained or not); results are cached per channel and go to <results>/runs_ch-<label>.csv; the tables are not
+    rewritten"""
+    channel_delay: int = 0
+    """V2V channel for the evaluation: age d >= 0 (steps) of every delivered message"""
+    channel_model: str = "independent"
+    """V2V channel for the evaluation: independent | gilbert drops"""
+    channel_burst_length: float = 3.0
+    """V2V channel for the evaluation, gilbert: mean loss-burst length in steps"""
+    channel_sweep: bool = False
+    """evaluate the selected runs over --sweep-losses x --sweep-delays (No-Comm runs once, as a reference) and write
+    fig_channel_robustness.{png,csv,md}; the tables are not rewritten"""
+    sweep_losses: str = SWEEP_LOSSES
+    """--channel-sweep: comma-separated packet losses p (issue 14's grid, plus 1 = nothing received)"""
+    sweep_delays: str = SWEEP_DELAYS
+    """--channel-sweep: comma-separated delays d (steps)"""
+
+
+def parse_sweep(text: str, kind, name: str) -> list:
+    """'0,0.1,0.2' -> [0.0, 0.1, 0.2]; ValueError naming the flag on a bad entry."""
+    try:
+        return [kind(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(f"--{name} must be comma-separated {kind.__name__}s, got {text!r}") from None
+
+
+def eval_channel(args: Args) -> dict:
+    """The V2V channel the evaluation runs under (intnet.IntNetConfig's channel_* fields)."""
+    return dict(channel_loss=args.channel_loss, channel_delay=args.channel_delay, channel_model=args.channel_model,
+                channel_burst_length=args.channel_burst_length)
 
 
 def parse_args(argv=None) -> Args:
@@ -116,6 +159,16 @@ def parse_args(argv=None) -> Args:
         parser.error(f"--episodes must be a positive integer, got {args.episodes}")
     if args.workers < 0 or args.render_episode < 0 or args.curve_window <= 0:
         parser.error("--workers and --render-episode must be >= 0 and --curve-window positive")
+    problems = train.channel_problems(args.channel_loss, args.channel_delay, args.channel_model, args.channel_burst_length)
+    try:
+        for p in parse_sweep(args.sweep_losses, float, "sweep-losses"):
+            problems += [f"--sweep-losses: {e}" for e in train.channel_problems(p, 0, args.channel_model, args.channel_burst_length)]
+        for d in parse_sweep(args.sweep_delays, int, "sweep-delays"):
+            problems += [f"--sweep-delays: {e}" for e in train.channel_problems(0.0, d, "independent", 3.0)]
+    except ValueError as err:
+        problems.append(str(err))
+    if problems:
+        parser.error("; ".join(problems))
     for path in args.runs.split(",") if args.method is None else []:
         if not os.path.isdir(path):
             parser.error(f"--runs {path}: no such folder")
@@ -146,7 +199,8 @@ def run_key(run: dict) -> dict:
     """The settings that place a run in a table cell."""
     a, n = run["config"]["args"], run["config"]["n_agents"]
     return {"scenario": a["scenario"], "method": a["method"], "seed": a["seed"], "n_agents": n,
-            "horizon": a["horizon"], "scheduler": not a["no_scheduler"], "env_version": a.get("env_version", "v1")}
+            "horizon": a["horizon"], "scheduler": not a["no_scheduler"], "env_version": a.get("env_version", "v1"),
+            "train_channel": train.trained_channel(a)}
 
 
 def default_n(scenario: str) -> int:
@@ -166,10 +220,19 @@ def load_run(run: dict):
     return ckpt["method"], spec, ckpt["model_config"], state, ckpt["episodes"]
 
 
-def evaluate_run(run: dict, args: Args) -> dict:
-    """Play args.episodes test episodes (seeds 10**9 + i) with the run's checkpoint; cached."""
+def evaluate_run(run: dict, args: Args, channel: Optional[dict] = None) -> dict:
+    """Play args.episodes test episodes (seeds 10**9 + i) with the run's checkpoint; cached.
+
+    channel: the V2V channel to evaluate under (channel_* fields of intnet.IntNetConfig), default
+    eval_channel(args); it replaces whatever channel the run was trained with, weights unchanged."""
+    import channel as channel_module
+
+    channel = eval_channel(args) if channel is None else channel
+    label = channel_module.channel_label(channel["channel_loss"], channel["channel_delay"], channel["channel_model"],
+                                         channel["channel_burst_length"])
     mode = "greedy" if args.greedy else "sampled"
-    cache = os.path.join(run["dir"], f"eval_{mode}_{args.episodes}.json")
+    suffix = "" if label == "none" else f"_ch-{label}"
+    cache = os.path.join(run["dir"], f"eval_{mode}_{args.episodes}{suffix}.json")
     mtime = os.path.getmtime(run["checkpoint"])
     if not args.force and os.path.exists(cache):
         with open(cache) as fh:
@@ -177,6 +240,7 @@ def evaluate_run(run: dict, args: Args) -> dict:
         if cached.get("checkpoint_mtime") == mtime and cached.get("format") == EVAL_FORMAT:
             return cached
     method, spec, cfg, state, trained = load_run(run)
+    cfg = {**cfg, **channel}  # older checkpoints have no channel fields: IntNetConfig's defaults are "no channel"
     tasks = [(i, args.greedy) for i in range(args.episodes)]
     if args.workers == 1:
         env, model = train.build_env_and_model(method, spec, cfg, state)
@@ -188,7 +252,7 @@ def evaluate_run(run: dict, args: Args) -> dict:
                                                        initargs=(method, spec, cfg, state)) as pool:
             episodes = pool.map(train.eval_episode, tasks, chunksize=1)
     reward_type = run["config"].get("reward_type", "team")
-    result = {"run": run["name"], **run_key(run), "trained_episodes": trained,
+    result = {"run": run["name"], **run_key(run), "eval_channel": label, **channel, "trained_episodes": trained,
               **summarise(episodes, args, reward_type=reward_type, gamma=run["config"]["args"]["gamma"],
                           env_version=run_key(run)["env_version"]),
               "checkpoint_mtime": mtime, "format": EVAL_FORMAT}
@@ -214,8 +278,13 @@ def summarise(episodes: list[dict], args: Args, reward_type: Optional[str] = Non
         density = m["links_used"] / m["links_possible"] if m["links_possible"] and m["comm_rounds"] else None
         per_episode.append({"arrived_all": m["arrived_all"], "collided": m["collided"], "team_return": m["team_return"],
                             "discounted_team_return": train.discounted_team_return(e, gamma), "steps": m["steps"],
-                            "graph_density": density, "links_outside_range": m["links_outside_range"]})
+                            "graph_density": density, "links_outside_range": m["links_outside_range"],
+                            # bytes the fleet sends per step (one packet per link sent) and the share that arrived
+                            "fleet_bytes_per_step": m.get("bytes_sent", 0.0) / max(m["steps"], 1),
+                            "delivered_fraction": (m.get("links_delivered", m["links_used"]) / m["links_used"]
+                                                   if m["links_used"] else None)})
     densities = [p["graph_density"] for p in per_episode if p["graph_density"] is not None]
+    delivered = [p["delivered_fraction"] for p in per_episode if p["delivered_fraction"] is not None]
     result = {
         "mode": mode, "episodes": len(episodes),
         "eval_seeds": f"{train.EVAL_SEED_OFFSET}..{train.EVAL_SEED_OFFSET + len(episodes) - 1}",
@@ -224,6 +293,9 @@ def summarise(episodes: list[dict], args: Args, reward_type: Optional[str] = Non
         "team_return": float(np.mean([p["team_return"] for p in per_episode])),
         "discounted_team_return": float(np.mean([p["discounted_team_return"] for p in per_episode])),
         "graph_density": float(np.mean(densities)) if densities else None,
+        "payload_bytes": episodes[0]["metrics"].get("payload_bytes", 0) if episodes else 0,
+        "fleet_bytes_per_step": float(np.mean([p["fleet_bytes_per_step"] for p in per_episode])),
+        "delivered_fraction": float(np.mean(delivered)) if delivered else None,
         "links_outside_range": int(sum(p["links_outside_range"] for p in per_episode)),
         **train.action_shares(episodes), "entropy": None, "explained_variance": None,
     }
@@ -394,7 +466,7 @@ def write_table(path_stem: str, title: str, header: list[str], rows: list[list[s
 
 
 def stat_row(label: dict, runs: list[dict], metric: str) -> dict:
-    mean, std, n = aggregate([r[metric] for r in runs])
+    mean, std, n = aggregate([r.get(metric) for r in runs])  # None (no such metric in an older result): no value
     return {**label, "metric": metric, "mean": mean, "std": std, "n_seeds": n,
             "seeds": " ".join(str(r["seed"]) for r in runs),
             "trained_episodes": " ".join(str(r["trained_episodes"]) for r in runs)}
@@ -453,7 +525,9 @@ def reference_table(references: dict, args: Args) -> str:
 def make_tables(results: list[dict], args: Args, references: Optional[dict] = None) -> str:
     references = references or {}
     all_results = results
-    results = of_version(results, args.env_version)
+    # the tables hold the paper's setting: runs trained and evaluated on lossless links (runs.csv lists all)
+    results = [r for r in of_version(results, args.env_version)
+               if r.get("train_channel", "none") == "none" and r.get("eval_channel", "none") == "none"]
     mode = "greedy (argmax)" if args.greedy else "sampled from the policy"
     common = f"{args.episodes} test episodes per run, env seeds {train.EVAL_SEED_OFFSET}+i; actions {mode}; mean ± std (sample std) over seeds, n = seeds"
     out = []
@@ -522,16 +596,20 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
         runs = select(results, scenario="intersection", method="intnet", n_agents=default_n("intersection"),
                       horizon=2, scheduler=sched)
         used += runs
-        rows.append([label, cell([r["graph_density"] for r in runs], 2), cell([r["arrival_rate"] for r in runs])])
-        csv_rows.append(stat_row({"setting": label}, runs, "graph_density"))
-        csv_rows.append(stat_row({"setting": label}, runs, "arrival_rate"))
+        rows.append([label, cell([r["graph_density"] for r in runs], 2), cell([r.get("payload_bytes") for r in runs], 0),
+                     cell([r.get("fleet_bytes_per_step") for r in runs], 0), cell([r["arrival_rate"] for r in runs])])
+        for metric in ("graph_density", "payload_bytes", "fleet_bytes_per_step", "arrival_rate"):
+            csv_rows.append(stat_row({"setting": label}, runs, metric))
         if not runs:
             missing.append(label)
     out.append(write_table(os.path.join(args.results, "table3_scheduler"),
                            "Table III: effect of the communication scheduler (IntNet, intersection)",
-                           ["", "Graph Density", "Success rate (%)"], rows, csv_rows,
+                           ["", "Graph Density", "Bytes / agent / step", "Fleet bytes / step", "Success rate (%)"], rows, csv_rows,
                            [common, "graph density: links received / possible directed links between active "
                             "CAVs within 60 m, pooled over an episode's steps and both rounds, averaged over episodes",
+                            "bytes / agent / step: the payload one agent sends per step in every round, its imagined "
+                            "steps' rounds included (float32, channel.py); fleet bytes / step: one packet per directed "
+                            "link of the learned graph, summed over rounds, mean over steps and episodes",
                             budget_note(used), "missing runs: " + (", ".join(missing) or "none")]))
 
     # Fig. 8: success vs horizon H (IntNet, lane merging).
@@ -549,9 +627,10 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
 
     # Every run, for reference.
     with open(os.path.join(args.results, "runs.csv"), "w", newline="") as fh:
-        fields = ["run", "env_version", "scenario", "method", "seed", "n_agents", "horizon", "scheduler", "trained_episodes",
-                  "mode", "episodes", "eval_seeds", "arrival_rate", "collision_rate", "team_return", "discounted_team_return",
-                  "graph_density", "links_outside_range", "entropy", "explained_variance", *train.ACTION_SHARE_FIELDS]
+        fields = ["run", "env_version", "scenario", "method", "seed", "n_agents", "horizon", "scheduler", "train_channel",
+                  "eval_channel", "trained_episodes", "mode", "episodes", "eval_seeds", "arrival_rate", "collision_rate",
+                  "team_return", "discounted_team_return", "graph_density", "payload_bytes", "fleet_bytes_per_step",
+                  "delivered_fraction", "links_outside_range", "entropy", "explained_variance", *train.ACTION_SHARE_FIELDS]
         writer = csv.DictWriter(fh, fields)
         writer.writeheader()
         writer.writerows({k: r.get(k) for k in fields} for r in all_results)
@@ -775,6 +854,137 @@ def render_gif(run: dict, args: Args) -> str:
     return path
 
 
+# ----------------------------------------------------------------------------------------------
+# 6. V2V channel robustness (channel.py; issue 14): arrival and collision vs packet loss and delay
+# ----------------------------------------------------------------------------------------------
+SWEEP_FIELDS = ["run", "method", "train_channel", "channel_model", "channel_loss", "channel_delay", "episodes",
+                "arrival_rate", "arrival_low95", "arrival_high95", "collision_rate", "team_return",
+                "delivered_fraction", "graph_density", "payload_bytes", "fleet_bytes_per_step", "trained_episodes"]
+
+
+def channel_sweep(runs: list[dict], args: Args) -> list[str]:
+    """Evaluate each run, weights unchanged, under every (p, d) of --sweep-losses x --sweep-delays on the
+    same test episodes (No-Comm once: it sends nothing), then write fig_channel_robustness.{csv,md,png}.
+
+    The channel draws its randomness from its own generator (channel.py choice 6), so every grid point of
+    a run sees the same traffic and samples from the same action stream until the channel changes
+    what it sees: the points differ by the channel, not by the luck of the draw.
+    """
+    import time
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    start = time.time()
+    losses = parse_sweep(args.sweep_losses, float, "sweep-losses")
+    delays = parse_sweep(args.sweep_delays, int, "sweep-delays")
+    rows = []
+    for run in runs:
+        if not os.path.exists(run["checkpoint"]):
+            print(f"skipping {run['name']}: no checkpoint.pt yet", file=sys.stderr)
+            continue
+        key = run_key(run)
+        grid = [(0.0, 0)] if key["method"] == "nocomm" else [(p, d) for d in delays for p in losses]
+        for p, d in grid:
+            channel = dict(channel_loss=p, channel_delay=d, channel_model=args.channel_model,
+                           channel_burst_length=args.channel_burst_length)
+            r = evaluate_run(run, args, channel)
+            arrived = [e["arrived_all"] for e in r["per_episode"]]
+            low, high = wilson_interval(int(sum(arrived)), len(arrived))
+            rows.append({**{k: r.get(k) for k in SWEEP_FIELDS}, "arrival_low95": low, "arrival_high95": high,
+                         "scenario": key["scenario"], "n_agents": key["n_agents"]})
+            print(f"{run['name']}  p={p:g} d={d}: arrival {r['arrival_rate']:.0f}%  collision {r['collision_rate']:.0f}%  "
+                  f"delivered {r['delivered_fraction'] if r['delivered_fraction'] is not None else float('nan'):.2f}  "
+                  f"fleet bytes/step {r['fleet_bytes_per_step']:.0f}")
+    if not rows:
+        print("--channel-sweep: no run with a checkpoint selected", file=sys.stderr)
+        return []
+    # the best constant action of each scenario on the same seeds: what a policy without inputs reaches
+    import policies
+
+    cells = sorted({(r["scenario"], r["n_agents"]) for r in rows})
+    references = evaluate_references([(sc, n, name) for sc, n in cells for name in policies.policy_names()
+                                      if name.startswith("constant:")], args) if args.references else {}
+    floors = {cell: best_constant(refs) for cell, refs in references.items()}
+    elapsed = time.time() - start
+    half = [(r["arrival_high95"] - r["arrival_low95"]) / 2 for r in rows]
+
+    stem = os.path.join(args.results, "fig_channel_robustness")
+    names = list(dict.fromkeys(r["run"] for r in rows))
+    header = ["Run", "trained on", "d"] + [f"p = {p:g}" for p in losses]
+    table = []
+    for name in names:
+        mine = [r for r in rows if r["run"] == name]
+        for d in sorted({r["channel_delay"] for r in mine}):
+            by_p = {r["channel_loss"]: r for r in mine if r["channel_delay"] == d}
+            table.append([name, mine[0]["train_channel"], str(d)] + [
+                f"{by_p[p]['arrival_rate']:.0f} / {by_p[p]['collision_rate']:.0f}" if p in by_p else "-" for p in losses])
+    bytes_notes = sorted({(r["method"], r["payload_bytes"]) for r in rows})
+    fleet = {r["run"]: r["fleet_bytes_per_step"] for r in rows if r["channel_loss"] == 0 and r["channel_delay"] == 0}
+    notes = [f"cells: test arrival % / collision % on {args.episodes} test episodes (env seeds {train.EVAL_SEED_OFFSET}+i), "
+             f"actions {'greedy' if args.greedy else 'sampled'}; weights as trained (no retraining); channel model "
+             f"{args.channel_model}" + (f" (mean burst {args.channel_burst_length:g} steps)" if args.channel_model == "gilbert" else ""),
+             "p = probability that a link's packet is lost at a step; d = age in steps of every delivered message "
+             "(channel.py); No-Comm sends nothing and is evaluated once",
+             "bytes one agent sends per step: " + ", ".join(f"{m} {b}" for m, b in bytes_notes),
+             "fleet bytes per step at p = 0, d = 0 (one packet per link of the graph sent): "
+             + ", ".join(f"{n} {b:.0f}" for n, b in fleet.items()),
+             "best constant action on the same seeds (arrival / collision %): " + (", ".join(
+                 f"{sc} (n={n}): {f[0]} {f[1]:.0f} / {references[(sc, n)][f[0]]['collision_rate']:.0f}"
+                 for (sc, n), f in floors.items() if f) or "not evaluated"),
+             "95% Wilson intervals of each arrival rate are in the CSV (arrival_low95, arrival_high95); their half "
+             f"width here is {min(half):.0f}-{max(half):.0f} points. The points of one run are paired (same test "
+             "seeds, same action stream until what the agents hear differs), which helps, but a difference of a "
+             "few points between two cells is within noise",
+             "trained on: the channel the run was trained under (none = the paper's lossless links)",
+             f"sweep wall time {elapsed:.0f} s (--workers {args.workers}; cached evaluations are reused)"]
+    write_table(stem, "V2V channel robustness: test arrival / collision (%) vs packet loss p and delay d",
+                header, table, [], notes)
+    with open(stem + ".csv", "w", newline="") as fh:  # write_table wrote an empty CSV: the sweep's rows go there
+        writer = csv.DictWriter(fh, SWEEP_FIELDS)
+        writer.writeheader()
+        writer.writerows({k: r[k] for k in SWEEP_FIELDS} for r in rows)
+
+    # one column per delay d, arrival on top and collision below; x = p, one line per run
+    metrics = (("arrival_rate", "test arrival rate (%)"), ("collision_rate", "test collision rate (%)"))
+    fig, axes = plt.subplots(2, len(delays), figsize=(4.2 * len(delays) + 3.5, 7.5), squeeze=False, sharey="row")
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for col, d in enumerate(delays):
+        for row, (metric, ylabel) in enumerate(metrics):
+            ax = axes[row, col]
+            for k, name in enumerate(names):
+                mine = [r for r in rows if r["run"] == name]
+                if mine[0]["method"] == "nocomm":  # sends nothing: the same at every p and d
+                    ax.axhline(mine[0][metric], color="grey", linestyle="-.", label=f"{name} (sends nothing)")
+                    continue
+                line = sorted((r for r in mine if r["channel_delay"] == d), key=lambda r: r["channel_loss"])
+                ax.plot([r["channel_loss"] for r in line], [r[metric] for r in line], marker="o", markersize=4,
+                        color=colours[k % len(colours)], label=name)
+                if metric == "arrival_rate":  # the 95% interval of each point
+                    ax.fill_between([r["channel_loss"] for r in line], [r["arrival_low95"] for r in line],
+                                    [r["arrival_high95"] for r in line], color=colours[k % len(colours)], alpha=0.08)
+            for (sc, n), f in floors.items():  # the best constant action (by arrival), both of its rates
+                if f:
+                    ax.axhline(references[(sc, n)][f[0]][metric], color="black", linestyle=(0, (1, 3)),
+                               label=f"always {f[0].split(':')[-1]} (best constant action), {sc}")
+            ax.set_title(f"delay d = {d} step{'s' if d != 1 else ''}", fontsize=10)
+            ax.set_xlabel("packet loss probability p per link and step")
+            if col == 0:
+                ax.set_ylabel(ylabel)
+            ax.grid(alpha=0.3)
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=8, loc="center left", bbox_to_anchor=(1 - 3.4 / fig.get_figwidth(), 0.5))
+    fig.suptitle(f"V2V channel robustness: {args.episodes} test episodes per point (band: 95% interval of the arrival "
+                 f"rate), weights as trained, {args.channel_model} drops", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1 - 3.5 / fig.get_figwidth(), 1))
+    fig.savefig(stem + ".png", dpi=110)
+    plt.close(fig)
+    print(f"channel sweep: {len(rows)} evaluations in {elapsed:.0f} s")
+    return [stem + ".png", stem + ".csv", stem + ".md"]
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     torch.set_num_threads(1)  # B = 1 rollouts: extra threads only add overhead
@@ -789,7 +999,27 @@ def main(argv=None) -> int:
     runs = find_runs(args.runs, args.only)
     if not runs:
         print(f"evaluate.py: no run folders (config.json) under {args.runs}", file=sys.stderr)
-    version_runs = [r for r in runs if run_key(r)["env_version"] == args.env_version]
+    if args.channel_sweep:  # the robustness figure only; the tables are not rewritten
+        written = channel_sweep(runs, args)
+        print("wrote:", *written, sep="\n  ")
+        return 0
+    label = train.trained_channel({f: getattr(args, f) for f in eval_channel(args)})
+    if label != "none":  # every run under one channel: a CSV of its own, the tables (lossless links) untouched
+        results = [evaluate_run(run, args) for run in runs if os.path.exists(run["checkpoint"])]
+        path = os.path.join(args.results, f"runs_ch-{label}.csv")
+        fields = ["run", "method", "train_channel", "eval_channel", "arrival_rate", "collision_rate", "team_return",
+                  "graph_density", "delivered_fraction", "payload_bytes", "fleet_bytes_per_step", "trained_episodes"]
+        with open(path, "w", newline="") as fh:
+            writer = csv.DictWriter(fh, fields)
+            writer.writeheader()
+            writer.writerows({k: r.get(k) for k in fields} for r in results)
+        for r in results:
+            print(f"{r['run']} under channel {label}: arrival {r['arrival_rate']:.1f}%  collision {r['collision_rate']:.1f}%  "
+                  f"delivered {r['delivered_fraction'] if r['delivered_fraction'] is not None else float('nan'):.2f}")
+        print("wrote:", path, sep="\n  ")
+        return 0
+    # the learning curves and Fig. 7 show runs trained on the paper's lossless links, as the tables
+    version_runs = [r for r in runs if run_key(r)["env_version"] == args.env_version and run_key(r)["train_channel"] == "none"]
     written = plot_learning_curves(version_runs, args)
     if not args.plots_only:
         results = []
@@ -802,6 +1032,7 @@ def main(argv=None) -> int:
             density = "-" if result["graph_density"] is None else f"{result['graph_density']:.2f}"
             print(f"{run['name']}: arrival {result['arrival_rate']:.1f}%  collision {result['collision_rate']:.1f}%  "
                   f"team return {result['team_return']:.2f}  density {density}  "
+                  f"bytes/agent/step {result['payload_bytes']}  fleet bytes/step {result['fleet_bytes_per_step']:.0f}  "
                   f"({result['episodes']} episodes, {result['mode']}, trained {result['trained_episodes']} episodes)")
         references = {}
         if args.references:

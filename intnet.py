@@ -13,6 +13,8 @@ same network. Equation -> code:
     Eq. (6) ............... ObservationPredictor (teacher-forced in IntNet.forward) + obs_prediction_loss
     Eq. (7) ............... discounted_returns + actor_critic_loss
     Table V ............... IntNetConfig
+    (not in the paper) .... channel.py: a V2V channel (packet loss, delay, bytes) between the graphs and the GATs,
+                            off by default (IntNetConfig.channel_*); IntNet.payload_layout lists what one agent sends
 
 Shapes use named axes: B episodes/envs, T time, N agents, H horizon, A actions, O observation size,
 D = enc_hid_size. Adjacency convention everywhere: adj[b, i, j] = 1 when agent i RECEIVES from agent j.
@@ -70,6 +72,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+import channel
+
 __all__ = [
     "IntNetConfig", "StepOutput", "ObservationEncoder", "gat_attention", "GATLayer", "CommScheduler",
     "ObservationPredictor", "PolicyValueHeads", "IntNet", "comm_range_graph", "masked_mean_messages",
@@ -115,6 +119,14 @@ class IntNetConfig:
     """tau of the schedulers' Gumbel-softmax (MAGIC uses PyTorch's default, 1)"""
     comm_passes: int = 1
     """K: communication passes per step of CommNet / IC3Net (IC3Net's default 1); unused by IntNet"""
+    channel_loss: float = 0.0
+    """V2V channel (channel.py, not in the paper): probability p that a link's packet is lost at a step, in [0, 1]"""
+    channel_delay: int = 0
+    """V2V channel: age d (steps) of every delivered message; 0 = the paper's instant delivery"""
+    channel_model: str = "independent"
+    """V2V channel: drops independent per link and step, or bursty from a Gilbert-Elliott chain ('gilbert')"""
+    channel_burst_length: float = 3.0
+    """V2V channel, gilbert: mean length of a loss burst in steps (Bad -> Good with probability 1 / L)"""
 
     def __post_init__(self):
         if not 1 <= self.horizon <= 6:
@@ -125,6 +137,7 @@ class IntNetConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.gumbel_temperature <= 0:
             raise ValueError(f"gumbel_temperature must be > 0, got {self.gumbel_temperature}")
+        channel.check_channel(self.channel_loss, self.channel_delay, self.channel_model, self.channel_burst_length)
 
 
 @dataclass
@@ -149,6 +162,8 @@ class StepOutput:
     """(B, N, O): f_obs(o^t, a^t) for Eq. (6) (IntNet only)"""
     intentions: Optional[Tensor] = None
     """(B, N, H, A): the intention set I_i^{t+H} of Eq. (2), fp^{t+H} first (IntNet only)"""
+    delivered: Optional[list] = None
+    """with a V2V channel (channel.py): per round, the links whose packet arrived (detached); None without"""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -246,7 +261,7 @@ class ObservationEncoder(nn.Module):
 # ----------------------------------------------------------------------------------------------
 # Eq. (5): graph attention
 # ----------------------------------------------------------------------------------------------
-def gat_attention(h: Tensor, W: Tensor, a: Tensor, adj: Tensor):
+def gat_attention(h: Tensor, W: Tensor, a: Tensor, adj: Tensor, senders: Optional[Tensor] = None):
     """Eq. (5): one graph-attention head, exactly as written in the paper.
 
         e_ij     = LeakyReLU_0.2( a^T [W h_i || W h_j] )
@@ -257,6 +272,8 @@ def gat_attention(h: Tensor, W: Tensor, a: Tensor, adj: Tensor):
     W   (..., F_in, F_out)
     a   (..., 2 * F_out)  first half multiplies W h_i (receiver), second half W h_j (sender)
     adj (..., N, N)       adj[i, j] = 1 when i receives from j; the diagonal is ignored (i always included)
+    senders (..., N, F_in) optional: what the senders' packets carry when it is not h (a delayed V2V
+                          channel, channel.py: h_j of d steps ago); the self term i always uses h_i
     ->  h_prime (..., N, F_out), alpha (..., N, N)
     Leading axes broadcast (GATLayer uses one for the heads).
     """
@@ -265,10 +282,14 @@ def gat_attention(h: Tensor, W: Tensor, a: Tensor, adj: Tensor):
     # a^T [W h_i || W h_j] = a_recv . W h_i + a_send . W h_j, computed once per node instead of per pair
     score_recv = Wh @ a[..., :f_out, None]                    # (..., N, 1)
     score_send = Wh @ a[..., f_out:, None]                    # (..., N, 1)
-    e = F.leaky_relu(score_recv + score_send.transpose(-1, -2), negative_slope=0.2)   # (..., N, N)
-
     n = h.shape[-2]
     eye = torch.eye(n, dtype=torch.bool, device=h.device)
+    if senders is None:
+        e = F.leaky_relu(score_recv + score_send.transpose(-1, -2), negative_slope=0.2)   # (..., N, N)
+    else:  # links j -> i carry the old W h_j; the self loop keeps the current W h_i
+        Ws = senders @ W
+        e_links = F.leaky_relu(score_recv + (Ws @ a[..., f_out:, None]).transpose(-1, -2), negative_slope=0.2)
+        e = torch.where(eye, F.leaky_relu(score_recv + score_send, negative_slope=0.2), e_links)
     weight = torch.where(eye, 1.0, adj.to(e.dtype))           # N(i) u {i}: self always included (choice 12)
     # Softmax restricted to the neighbourhood, written as weight * exp so that a 0/1 graph gives Eq. (5)
     # exactly and a straight-through graph still receives gradients (choice 13). The shift is the
@@ -278,7 +299,10 @@ def gat_attention(h: Tensor, W: Tensor, a: Tensor, adj: Tensor):
     shift = e.masked_fill(weight <= 0, float("-inf")).amax(dim=-1, keepdim=True).detach()
     numer = weight * torch.exp((e - shift).clamp(max=0.0))
     alpha = numer / numer.sum(dim=-1, keepdim=True)
-    return alpha @ Wh, alpha
+    if senders is None:
+        return alpha @ Wh, alpha
+    self_weight = alpha.diagonal(dim1=-2, dim2=-1)[..., None]   # (..., N, 1): alpha_ii
+    return alpha.masked_fill(eye, 0.0) @ Ws + self_weight * Wh, alpha
 
 
 class GATLayer(nn.Module):
@@ -286,7 +310,7 @@ class GATLayer(nn.Module):
 
     Heads are concatenated (round 1: gat_num_heads x gat_hid_size) or averaged (round 2 and the
     scheduler's encoder); a bias is added after aggregation (MAGIC).
-        x (B, N, F_in), adj (B, N, N) -> out (B, N, K*F_out or F_out), alpha (B, K, N, N)
+        x (B, N, F_in), adj (B, N, N)[, senders (B, N, F_in)] -> out (B, N, K*F_out or F_out), alpha (B, K, N, N)
     """
 
     def __init__(self, in_size: int, out_size: int, num_heads: int, average: bool):
@@ -300,9 +324,10 @@ class GATLayer(nn.Module):
         nn.init.normal_(self.W, std=gain * math.sqrt(2.0 / (in_size + num_heads * out_size)))
         nn.init.normal_(self.a, std=gain * math.sqrt(2.0 / (out_size + num_heads)))
 
-    def forward(self, x: Tensor, adj: Tensor):
+    def forward(self, x: Tensor, adj: Tensor, senders: Optional[Tensor] = None):
         # one gat_attention call for all K heads: a head axis K is inserted before the agent axis
-        heads, alpha = gat_attention(x.unsqueeze(-3), self.W, self.a, adj.unsqueeze(-3))  # (B, K, N, F_out)
+        old = None if senders is None else senders.unsqueeze(-3)   # delayed channel: what the links carry
+        heads, alpha = gat_attention(x.unsqueeze(-3), self.W, self.a, adj.unsqueeze(-3), old)  # (B, K, N, F_out)
         if self.average:
             out = heads.mean(dim=-3)
         else:
@@ -427,8 +452,11 @@ class IntNet(nn.Module):
       6. heads on cat(h_i, comm_i): action distribution (= fp_i^t, Eq. 1) and value
       7. f_obs(o^t, a^t) for Eq. (6)
 
-    State: {"h", "c": (B, N, D) LSTM, "fingerprint": (B, N, A) fp^{t-1}}.
-    Draws: {"action": (B, N), "gumbel_1", "gumbel_2": (B, N, N, 2)} (no Gumbel keys without scheduler).
+    State: {"h", "c": (B, N, D) LSTM, "fingerprint": (B, N, A) fp^{t-1}} (+ "channel_*" with a V2V channel).
+    Draws: {"action": (B, N), "gumbel_1", "gumbel_2": (B, N, N, 2)} (no Gumbel keys without scheduler;
+    + "channel_u" (B, N, N) with a lossy channel).
+    A V2V channel (cfg.channel_*, channel.py; off by default) sits between the graphs and the GAT rounds:
+    every round, the imagined ones included, reads the delivered links and the senders' old content.
     """
 
     reward_type = "team"  # cooperative game (§III-D): every agent is trained on the team reward
@@ -445,27 +473,48 @@ class IntNet(nn.Module):
         self.round2 = GATLayer(cfg.gat_num_heads * cfg.gat_hid_size + H * A, D, cfg.gat_num_heads_out, average=True)
         self.obs_predictor = ObservationPredictor(obs_dim, A, cfg.obs_predictor_hid_size)
         self.heads = PolicyValueHeads(2 * D, A)
+        self.channel = channel.make_channel(cfg, channel.payload_parts(self.payload_layout()))
+
+    def payload_layout(self) -> list:
+        """What one agent sends per step: [(round, adjacency index, {part: float32 count})] (channel.py).
+
+        Rounds 1-2 of Eqs. (1)-(2) and, per imagined step t+k of Eqs. (2)-(4), the imagined message
+        (+ fingerprint fp^{t+k-1}; at k = 1 it is fp^{t-1}, already sent in round 1) and the imagined
+        round-1 output, over the same two graphs (channel.py choice 4)."""
+        D, A, H = self.cfg.enc_hid_size, self.n_actions, self.cfg.horizon
+        round1_out = self.cfg.gat_num_heads * self.cfg.gat_hid_size
+        layout = [("round 1", 0, {"message": D, "fingerprint": A}),
+                  ("round 2", 1, {"round1_out": round1_out, "intentions": H * A})]
+        for k in range(1, H + 1):
+            layout.append((f"imagined t+{k}, round 1", 0, {f"imagined{k}_message": D,
+                                                           **({f"imagined{k}_fingerprint": A} if k > 1 else {})}))
+            layout.append((f"imagined t+{k}, round 2", 1, {f"imagined{k}_round1_out": round1_out}))
+        return layout
 
     def initial_state(self, batch_size: int, n_agents: int) -> dict:
         D, A = self.cfg.enc_hid_size, self.n_actions
         zeros = torch.zeros(batch_size, n_agents, D)
         return {"h": zeros, "c": zeros.clone(),
                 # Eq. (1) at t = 0: no previous decision, so the uniform distribution (choice 2)
-                "fingerprint": torch.full((batch_size, n_agents, A), 1.0 / A)}
+                "fingerprint": torch.full((batch_size, n_agents, A), 1.0 / A),
+                **self.channel.initial_state(batch_size, n_agents)}    # {} without a channel
 
     # -- the two communication rounds, used by the real step and by every imagined step ---------
-    def _round1(self, messages: Tensor, fingerprint: Tensor, graph: Tensor) -> Tensor:
-        """First communication step: [m_i, fp_i^{t-1}] over G1 (Eq. 1 + Eq. 5). -> (B, N, K*gat_hid)"""
-        out, _ = self.round1(torch.cat([messages, fingerprint], dim=-1), graph)  # fingerprint rides with m_i (choice 3)
+    def _round1(self, messages: Tensor, fingerprint: Tensor, graph: Tensor, senders: Optional[Tensor] = None) -> Tensor:
+        """First communication step: [m_i, fp_i^{t-1}] over G1 (Eq. 1 + Eq. 5). -> (B, N, K*gat_hid)
+        `senders`: the same node features as the links deliver them, when a delayed channel ages them."""
+        out, _ = self.round1(torch.cat([messages, fingerprint], dim=-1), graph, senders)  # fingerprint rides with m_i (choice 3)
         return F.elu(out)                                      # ELU after round 1, as MAGIC (choice 14)
 
-    def _round2(self, round1_out: Tensor, intentions: Tensor, graph: Tensor, active: Tensor) -> Tensor:
+    def _round2(self, round1_out: Tensor, intentions: Tensor, graph: Tensor, active: Tensor,
+                senders: Optional[Tensor] = None) -> Tensor:
         """Second communication step: [round-1 output, flatten(I_i)] over G2 (Eq. 2 + Eq. 5). -> (B, N, D)"""
-        out, _ = self.round2(torch.cat([round1_out, intentions.flatten(-2)], dim=-1), graph)
+        out, _ = self.round2(torch.cat([round1_out, intentions.flatten(-2)], dim=-1), graph, senders)
         return out * active[..., None].to(out.dtype)  # an inactive agent receives nothing (MAGIC)
 
     def predict_intentions(self, obs: Tensor, h: Tensor, c: Tensor, fingerprint: Tensor, graph1: Tensor,
-                           graph2: Tensor, active: Tensor, horizon: Optional[int] = None) -> Tensor:
+                           graph2: Tensor, active: Tensor, horizon: Optional[int] = None,
+                           relay: Optional[channel.Relay] = None) -> Tensor:
         """Eqs. (2)-(4): the intention set I_i^{t+H}, for all agents jointly.
 
             o_hat^{t+1}   = f_obs(o^t,         fp^{t-1})                         Eq. (4), h = 1
@@ -477,18 +526,25 @@ class IntNet(nn.Module):
         latest predicted fingerprints (through graph1, the round-1 graph that carries fingerprints).
         obs (B, N, O); h, c (B, N, D) = this step's LSTM state; fingerprint (B, N, A) = fp^{t-1};
         graph1, graph2 (B, N, N); active (B, N) -> (B, N, H, A). `horizon` defaults to cfg.horizon.
+        relay: this step's V2V channel (channel.py), None without one: graph1/graph2 are then the delivered
+        graphs, and every imagined exchange reads the senders' content of d steps ago (channel.py choice 4).
         """
         H = self.cfg.horizon if horizon is None else horizon
         # at imagined steps the round-2 intention slot is empty: they are what is being computed (choice 7)
         no_intentions = obs.new_zeros(*obs.shape[:-1], self.cfg.horizon, self.n_actions)
         predicted_obs, fp = obs, fingerprint                  # h = 1 starts from o^t and fp^{t-1} (choice 6)
         future = []
-        for _ in range(H):  # the recursion of Eq. (4); each pass handles every agent of every episode
-            others_fp = masked_mean_messages(fp, graph1)       # fp_{-i}: only the fingerprints i received (choice 5)
+        for k in range(1, H + 1):  # the recursion of Eq. (4); each pass handles every agent of every episode
+            fp_key = "fingerprint" if k == 1 else f"imagined{k}_fingerprint"   # channel payload names
+            # fp_{-i}: only the fingerprints i received (choice 5), as the channel delivers them
+            others_fp = masked_mean_messages(channel.value(relay, fp_key, fp), graph1)
             # Eq. (4); detached so L_AC does not train f_obs, which Eq. (6) alone trains (choice 9)
             predicted_obs = self.obs_predictor(predicted_obs, fp, others_fp).detach()
             h, c = self.encoder(predicted_obs, h, c)           # imagined message m_hat^{t+h}, never stored
-            comm = self._round2(self._round1(h, fp, graph1), no_intentions, graph2, active)
+            round1_out = self._round1(h, fp, graph1, channel.senders(relay, {f"imagined{k}_message": h, fp_key: fp}))
+            comm = self._round2(round1_out, no_intentions, graph2, active,
+                                channel.senders(relay, {f"imagined{k}_round1_out": round1_out},
+                                                constant=no_intentions.flatten(-2)))
             fp = torch.softmax(self.heads.policy(torch.cat([h, comm], dim=-1)), dim=-1)  # Eq. (3)
             future.append(fp)
         return torch.stack(future[::-1], dim=-2)               # Eq. (2) order: fp^{t+H} first (choice 8)
@@ -515,10 +571,16 @@ class IntNet(nn.Module):
             graph1 = graph2 = allowed
             new_draws = {}
 
+        scheduled = [graph1.detach(), graph2.detach()]      # what is sent (graph density, bytes)
+        # V2V channel (channel.py; None when off): drop links, age the content the links carry
+        relay = self.channel.begin(state, active, draws)
+        graph1, graph2 = channel.deliver(relay, graph1), channel.deliver(relay, graph2)
+
         # 3-5. round 1 (messages + fingerprints), intentions, round 2 (intentions)
-        round1_out = self._round1(h, fp_prev, graph1)
-        intentions = self.predict_intentions(obs, h, c, fp_prev, graph1, graph2, active)
-        comm = self._round2(round1_out, intentions, graph2, active)
+        round1_out = self._round1(h, fp_prev, graph1, channel.senders(relay, {"message": h, "fingerprint": fp_prev}))
+        intentions = self.predict_intentions(obs, h, c, fp_prev, graph1, graph2, active, relay=relay)
+        comm = self._round2(round1_out, intentions, graph2, active,
+                            channel.senders(relay, {"round1_out": round1_out, "intentions": intentions.flatten(-2)}))
 
         # 6. policy and value heads (Fig. 2); the action distribution is the next fingerprint (Eq. 1)
         logits, value = self.heads(torch.cat([h, comm], dim=-1))   # choice 15
@@ -527,30 +589,37 @@ class IntNet(nn.Module):
 
         # 7. Eq. (6) input: f_obs(o^t, a^t) with the real actions in place of the fingerprints (choice 10)
         taken = F.one_hot(action, self.n_actions).to(obs.dtype)
+        # (with a channel graph1 is the delivered graph: f_obs learns from the senders it will hear; the actions
+        # are this step's, a teacher-forced target of what happened, not a message, so they are not aged)
         predicted_next_obs = self.obs_predictor(obs, taken, masked_mean_messages(taken, graph1.detach()))
 
+        new_state, new_draws = channel.finish(relay, {"h": h, "c": c, "fingerprint": probs}, new_draws)
         out = StepOutput(action=action, log_prob=log_prob, entropy=entropy, probs=probs, value=value,
-                         adjacency=[graph1.detach(), graph2.detach()], draws=new_draws,
-                         predicted_next_obs=predicted_next_obs, intentions=intentions)
-        return out, {"h": h, "c": c, "fingerprint": probs}
+                         adjacency=scheduled, draws=new_draws, predicted_next_obs=predicted_next_obs,
+                         intentions=intentions,
+                         delivered=None if relay is None else [graph1.detach(), graph2.detach()])
+        return out, new_state
 
 
 # ----------------------------------------------------------------------------------------------
 # Losses of §III-C (used by train.py for every method)
 # ----------------------------------------------------------------------------------------------
-def discounted_returns(rewards: Tensor, mask: Tensor, gamma: float) -> Tensor:
+def discounted_returns(rewards: Tensor, mask: Tensor, gamma: float, ends: Optional[Tensor] = None) -> Tensor:
     """Monte-Carlo returns R_t = r_t + gamma * R_{t+1}, computed backwards in time.
 
     rewards, mask (B, T, N); mask = 1 while the agent's episode runs. R_t is 0 where mask is 0, so a
-    return never reaches past the end of an episode (or past an agent's own end, if the mask says so):
-    each row b must be one episode, or episodes separated by at least one masked step.
+    return never reaches past the end of an episode (or past an agent's own end, if the mask says so).
+    ends (B, T) bool, optional: step t is the last of an episode, and R_t = r_t there (a row may
+    then hold episodes back to back, as the trainer's streams do); without it each row b must be
+    one episode, or episodes separated by at least one masked step.
     -> (B, T, N)
     """
     mask = mask.to(rewards.dtype)
+    cont = torch.ones_like(rewards[:, :, 0]) if ends is None else 1.0 - ends.to(rewards.dtype)  # (B, T)
     returns = torch.zeros_like(rewards)
     running = torch.zeros_like(rewards[:, 0])
     for t in range(rewards.shape[1] - 1, -1, -1):              # a loop over time, as MAGIC's trainer
-        running = mask[:, t] * (rewards[:, t] + gamma * running)
+        running = mask[:, t] * (rewards[:, t] + gamma * cont[:, t, None] * running)
         returns[:, t] = running
     return returns
 
