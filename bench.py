@@ -3,7 +3,7 @@
     python bench.py env     # env steps/s: this project's env vs stock highway-env + LidarObservation
     python bench.py lidar   # one LiDAR pass: vectorised vs highway-env's LidarObservation, same state
     python bench.py model   # IntNet forward+backward agent-steps/s on a 200-step rollout batch
-    python bench.py train   # training env steps/s (learning included) with 1 and 2 workers
+    python bench.py train   # training env steps/s (learning included), engine vs highway-env backend
     python bench.py engine  # engine.py vs env.py env steps/s per core, random actions, B = 256
     python bench.py parity  # engine.py vs env.py step by step: 200 episodes per scenario and policy
 
@@ -202,38 +202,41 @@ def bench_model(repeats: int, episodes: int = 5, steps: int = 40, n_agents: int 
 
 # ----------------------------------------------------------------------------------- train
 def bench_train(episodes: int, repeats: int, scenario: str = "highway") -> None:
-    """Training throughput, learning included, with 1 and with 2 rollout workers.
+    """Training throughput, learning included, of the one training loop on each simulator.
 
-    Runs the real `train.py` (IntNet, Table V settings) in a subprocess for `episodes` episodes
-    into a temporary folder and reads its progress.csv with train.throughput (the first update,
-    which includes worker start-up, is left out).
+    Runs the real `train.py` (Table V settings, its default --streams and --batch-size) in a
+    subprocess for `episodes` episodes into a temporary folder, once with --backend highway-env
+    (B env.py envs) and once with --backend engine, for IntNet and No-Comm, and reads each
+    progress.csv with train.throughput (the first update, which includes start-up and numba's
+    compilation, is left out). The process uses every core it is given (torch threads:
+    --learner-threads 1, the engine one core).
     """
     import subprocess
-    import sys
     import tempfile
 
     import train
 
     print(f"train.py --scenario {scenario} --episodes {episodes}: env steps/s (learning included) "
           f"and learning's share of wall time; median of {repeats}")
-    results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for workers in (1, 2):
-            rates, shares = [], []
-            for r in range(repeats):
-                name = f"w{workers}_r{r}"
-                subprocess.run(
-                    [sys.executable, "train.py", "--scenario", scenario, "--episodes", str(episodes),
-                     "--workers", str(workers), "--out", tmp, "--run-name", name, "--no-tensorboard"],
-                    check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                )
-                stats = train.throughput(f"{tmp}/{name}/progress.csv")
-                rates.append(stats["env_steps_per_s"])
-                shares.append(stats["learn_fraction"])
-            results[workers] = (statistics.median(rates), statistics.median(shares))
-            print(f"  {workers} worker(s): {results[workers][0]:7.1f} env steps/s, "
-                  f"learning {100 * results[workers][1]:4.1f}% of wall time")
-    print(f"  2 workers / 1 worker: {results[2][0] / results[1][0]:.2f}x")
+        for method in ("intnet", "nocomm"):
+            rates = {}
+            for backend in ("highway-env", "engine"):
+                values, shares = [], []
+                for r in range(repeats):
+                    name = f"{method}_{backend}_r{r}"
+                    subprocess.run(
+                        [sys.executable, "train.py", "--scenario", scenario, "--method", method, "--episodes",
+                         str(episodes), "--backend", backend, "--out", tmp, "--run-name", name, "--no-tensorboard"],
+                        check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                    )
+                    stats = train.throughput(f"{tmp}/{name}/progress.csv")
+                    values.append(stats["env_steps_per_s"])
+                    shares.append(stats["learn_fraction"])
+                rates[backend] = statistics.median(values)
+                print(f"  {method:<7} {backend:<12} {rates[backend]:8.1f} env steps/s, "
+                      f"learning {100 * statistics.median(shares):4.1f}% of wall time", flush=True)
+            print(f"  {method:<7} engine / highway-env: {rates['engine'] / rates['highway-env']:.1f}x")
 
 
 # ---------------------------------------------------------------------------------- engine
@@ -302,7 +305,7 @@ def main() -> None:
     parser.add_argument("what", choices=["env", "lidar", "model", "train", "engine", "parity"], help="what to benchmark")
     parser.add_argument("--repeats", type=int, default=5, help="repeats; the median is printed")
     parser.add_argument("--steps", type=int, default=300, help="env steps (env) or states (lidar) per repeat")
-    parser.add_argument("--episodes", type=int, default=400, help="training episodes per repeat (train), "
+    parser.add_argument("--episodes", type=int, default=1200, help="training episodes per repeat (train), "
                         "episodes per scenario and policy (parity, default 200)")
     args = parser.parse_args()
     if args.repeats < 1 or args.steps < 1 or args.episodes < 1:

@@ -2,36 +2,37 @@
 
 One file, read top to bottom (CleanRL style):
   1. `Args`        the whole configuration, one documented field each; `--help` is built from it.
-  2. rollout       `run_episode` plays one whole episode at B=1 without gradients and records
-                   everything the learner needs (it is shared with evaluate.py).
-  3. workers       a `multiprocessing` Pool; each worker holds its own env and a CPU copy of the
-                   model and collects whole episodes until its share of `batch_size` env steps.
-  4. learner       packs the episodes into (B, T, N, ...) tensors, replays the forward pass with
-                   gradients using the rollout's recorded random draws, computes Eq. (7) + Eq. (6)
-                   and takes one optimiser step.
-  5. main loop     progress bar, CSV + TensorBoard logs, atomic checkpoints, --resume, NaN guard.
+  2. evaluation    `run_episode` plays one whole episode of env.py at B=1 without gradients
+                   (evaluate.py's rollout, with its worker pool helpers).
+  3. rollout       `collect_rollout` steps B streams (envs) in lockstep, one batched forward per
+                   step for all B*N agents with gradients kept; each stream plays whole episodes
+                   until it has batch_size env steps. The envs are engine.py's compiled twin of
+                   env.py by default (`--backend engine`) or B env.py envs (`--backend highway-env`).
+  4. losses        Eq. (7) + Eq. (6) on the rollout's (B, T, N) tensors; one optimiser step.
+  5. main loop     progress bar, CSV + TensorBoard logs, atomic checkpoints, exact --resume, NaN guard.
 
-Shapes: B episodes (rows), T time steps, N agents (CAVs), O observation size, A actions,
-R communication rounds.
+Shapes: B streams (envs stepped together), T time steps, N agents (CAVs), O observation size,
+A actions, R communication rounds.
 
 Implementation details (paper Table V and IC3Net/MAGIC, whose trainer IntNet builds on):
-  1. each update uses whole episodes until >= batch_size (200) env steps are gathered, split
-     over the workers as in IC3Net (each collects whole episodes until its share);   collect_share
-  2. Monte-Carlo returns R_t = r_t + gamma R_{t+1}, gamma = 0.9, masked for finished
-     agents;                                                     compute_losses / discounted_returns
+  1. one update = whole episodes from each of `streams` envs until each has >= batch_size (200,
+     Table V) env steps: IC3Net's and MAGIC's trainers collect batch_size steps in each of their
+     nprocesses workers and sum the gradients (README "Batch"); collect_rollout
+  2. Monte-Carlo returns R_t = r_t + gamma R_{t+1}, gamma = 0.9, cut at every episode's end
+     (a stream plays its episodes back to back);          episode_returns / credited_returns
   3. A2C, Eq. (7): advantage R - V (V detached), value loss weighted by value_coeff = 0.01,
      summed over agent-steps and divided by the number of env steps (MAGIC); actor_critic_loss
   4. the observation predictor f_obs is trained at the same time on the same transitions
      (Eq. 6), masked to agents that act at t and have a real observation at t+1; compute_losses
-  5. model.reward_type picks the reward: "team" = infos["team_reward"] broadcast to every
-     agent, "individual" = the env's per-agent rewards;                        compute_losses
+  5. model.reward_type picks the reward: "team" = the team reward (mean over CAVs) broadcast to
+     every agent, "individual" = each CAV's own;                                episode_returns
   6. RMSprop(alpha=0.97, eps=1e-6) as MAGIC, lr 1e-4 as Table V; no gradient clipping and no
      entropy bonus by default (MAGIC's defaults);                               make_optimizer
-  7. rollouts run the model without gradients; the learner replays them in one batched pass
-     with the recorded random draws (actions, gates, Gumbel noise), so gradients are those of
-     the exact rollout (replay_logprob_err in progress.csv checks it);              replay
-  8. seeds: training episode k uses env/torch seeds from SeedSequence([seed, k]) (< 10**9);
-     evaluation episode i uses env seed 10**9 + i, so the two never overlap;  episode_seeds
+  7. the rollout runs the model with gradients, so the loss differentiates exactly the actions
+     taken (no second pass);                                                    collect_rollout
+  8. seeds: training episode k (counted over all streams, in the order they start) uses the env
+     seed of SeedSequence([seed, k]) (< 10**9); update u seeds torch with SeedSequence([seed,
+     UPDATE_WORD, u]); evaluation episode i uses env seed 10**9 + i, so the two never overlap.
 """
 
 from __future__ import annotations
@@ -42,7 +43,6 @@ import dataclasses
 import importlib
 import json
 import math
-import multiprocessing
 import os
 import random
 import signal
@@ -68,12 +68,15 @@ METHODS = {
 SCENARIO_NAMES = ("highway", "intersection", "merge", "highway-far")  # env.SCENARIOS; highway-far: a variant
 HORIZONS = range(1, 7)  # Fig. 8 explores H = 1..6
 OPTIMIZERS = ("rmsprop", "adam")
+CHANNEL_MODELS = ("independent", "gilbert")  # channel.CHANNEL_MODELS (not imported here: keeps --help light)
 ENV_VERSIONS = ("v2", "v1")  # env.VERSIONS (not imported here: env.py pulls in highway-env)
 EVAL_SEED_OFFSET = 10**9
 """Evaluation episode i uses env seed EVAL_SEED_OFFSET + i; training env seeds are < 10**9."""
 ACTION_NAMES = tuple(ACTIONS)  # env.py's meta-actions 0..4, in index order (policies.ACTIONS)
 ACTION_SHARE_FIELDS = [f"share_{a}" for a in ACTION_NAMES]
 """progress.csv / runs.csv: fraction of active agent-steps taking each action (a constant policy shows as 1.0)."""
+BACKENDS = ("engine", "highway-env")  # engine.BACKENDS (not imported here: keeps --help light)
+UPDATE_WORD = 7919  # SeedSequence([seed, UPDATE_WORD, u]) seeds torch at update u
 EXIT_BAD_ARGS, EXIT_NONFINITE, EXIT_INTERRUPTED = 2, 3, 130
 
 
@@ -89,8 +92,12 @@ class Args:
     episodes: int = 5000
     """training budget in episodes (whole episodes, as the paper counts them); the run stops at
     the first update that reaches it"""
-    workers: int = 0
-    """rollout worker processes (0 = one per CPU core)"""
+    backend: str = "engine"
+    """simulator: engine (engine.py, env.py's compiled batched twin, checked step by step against it) |
+    highway-env (B env.py envs, the reference, stepped one after another)"""
+    streams: int = 16
+    """envs stepped in lockstep; each plays whole episodes until it has --batch-size env steps per update
+    (IC3Net/MAGIC: nprocesses = 16 workers x batch_size steps each)"""
     horizon: int = 2
     """IntNet prediction horizon H (1..6, Fig. 8); ignored by the baselines"""
     no_scheduler: bool = False
@@ -106,7 +113,8 @@ class Args:
     resume: Optional[str] = None
     """run folder (or its checkpoint.pt) to continue exactly; --episodes may raise the budget"""
     batch_size: int = 200
-    """env steps per update (Table V); whole episodes are collected until at least this many"""
+    """env steps per stream per update (Table V's batch_size, per IC3Net/MAGIC process): each stream plays
+    whole episodes until it has at least this many"""
     lr: float = 1e-4
     """learning rate (Table V: 0.0001)"""
     optimizer: str = "rmsprop"
@@ -122,7 +130,7 @@ class Args:
     max_grad_norm: float = 0.0
     """clip the gradient norm to this value (0 = no clipping, as in MAGIC)"""
     learner_threads: int = 1
-    """torch threads of the learner process (its many small ops run slower with more on 2 cores)"""
+    """torch threads of the training process (its many small ops run slower with more on 2 cores)"""
     checkpoint_every: int = 500
     """write runs/.../checkpoint.pt every this many episodes (and always at the end)"""
     run_name: Optional[str] = None
@@ -131,6 +139,15 @@ class Args:
     """TensorBoard events are written beside progress.csv; --no-tensorboard skips them"""
     debug_nan_at_update: int = -1
     """test hook: make the loss NaN at this update (1-based) to exercise the NaN guard (-1 = off)"""
+    channel_loss: float = 0.0
+    """V2V channel (channel.py, README "V2V channel"): probability p in [0, 1] that a link's packet is lost at a
+    step; 0 = the paper's lossless links. A run trained with a channel gets a -p<p>[-d<d>][-ge<L>] name suffix"""
+    channel_delay: int = 0
+    """V2V channel: every delivered message is this many steps old (>= 0; nothing arrives before step d)"""
+    channel_model: str = "independent"
+    """V2V channel drops: independent per link and step | gilbert (bursty Gilbert-Elliott chain per link)"""
+    channel_burst_length: float = 3.0
+    """V2V channel, gilbert: mean loss-burst length in steps (>= 1; p <= L / (L + 1) unless p = 1)"""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -180,10 +197,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser_from_dataclass(
         Args,
         description=__doc__.split("\n")[0],
-        epilog=f"Training episode k uses env/torch seeds drawn from SeedSequence([seed, k]) (env seeds "
+        epilog=f"Training episode k uses the env seed drawn from SeedSequence([seed, k]) (env seeds "
         f"< 10**9); evaluate.py uses env seeds >= {EVAL_SEED_OFFSET}, so the two never overlap.",
         choices={"scenario": SCENARIO_NAMES, "method": tuple(METHODS), "horizon": tuple(HORIZONS), "optimizer": OPTIMIZERS,
-                 "env_version": ENV_VERSIONS},
+                 "env_version": ENV_VERSIONS, "channel_model": CHANNEL_MODELS, "backend": BACKENDS},
     )
 
 
@@ -198,31 +215,46 @@ def parse_args(argv=None) -> tuple[Args, set]:
         action.default = argparse.SUPPRESS
     explicit = set(vars(parser.parse_args(argv)))
     problems = []
-    for name in ("episodes", "batch_size", "checkpoint_every", "learner_threads"):
+    for name in ("episodes", "batch_size", "streams", "checkpoint_every", "learner_threads"):
         if getattr(args, name) <= 0:
             problems.append(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
-    if args.workers < 0:
-        problems.append(f"--workers must be >= 0 (0 = one per core), got {args.workers}")
     if args.n_agents is not None and args.n_agents < 1:
         problems.append(f"--n-agents must be a positive integer, got {args.n_agents}")
     if not args.lr > 0:
         problems.append(f"--lr must be positive, got {args.lr}")
     if not 0.0 <= args.gamma <= 1.0:
         problems.append(f"--gamma must be in [0, 1], got {args.gamma}")
+    problems += channel_problems(args.channel_loss, args.channel_delay, args.channel_model, args.channel_burst_length)
     if problems:
         parser.error("; ".join(problems))
     return args, explicit
+
+
+def channel_problems(loss: float, delay: int, model: str, burst_length: float) -> list[str]:
+    """The V2V channel flags' errors as --flag messages (train.py and evaluate.py), [] if valid."""
+    import channel
+
+    try:
+        channel.check_channel(loss, delay, model, burst_length)
+    except ValueError as err:
+        flag = next(f for words, f in (("delay", "--channel-delay"), ("model", "--channel-model"),
+                                       ("burst length must", "--channel-burst-length"), ("", "--channel-loss"))
+                    if words in str(err))
+        return [f"{flag}: {err}"]
+    return []
 
 
 # ----------------------------------------------------------------------------------------------
 # Model and environment construction (the only place that knows about methods).
 # ----------------------------------------------------------------------------------------------
 def model_config(args: Args):
-    """intnet.IntNetConfig from Table V defaults with this run's overrides."""
+    """intnet.IntNetConfig from Table V defaults with this run's overrides (and its V2V channel)."""
     import intnet
 
     wanted = dict(batch_size=args.batch_size, learning_rate=args.lr, gamma=args.gamma, value_coeff=args.value_coeff,
-                  horizon=args.horizon, use_scheduler=not args.no_scheduler)
+                  horizon=args.horizon, use_scheduler=not args.no_scheduler, channel_loss=args.channel_loss,
+                  channel_delay=args.channel_delay, channel_model=args.channel_model,
+                  channel_burst_length=args.channel_burst_length)
     names = {f.name for f in dataclasses.fields(intnet.IntNetConfig)}
     return intnet.IntNetConfig(**{k: v for k, v in wanted.items() if k in names})
 
@@ -241,15 +273,44 @@ def env_kwargs(args: Args) -> dict:
     return dict(scenario=args.scenario, n_cavs=args.n_agents, version=args.env_version)
 
 
-def make_env(scenario: str, n_cavs=None, render_mode=None, version="v2"):
+def make_env(scenario: str, n_cavs=None, render_mode=None, version="v2", backend="highway-env"):
+    """One env with env.py's PettingZoo interface: env.py itself (highway-env, the reference), or
+    engine.EngineParallelEnv (the same episodes on the compiled engine; no rendering)."""
+    if backend == "engine":
+        import engine
+
+        if render_mode is not None:
+            raise ValueError("rendering needs the highway-env backend (env.py)")
+        return engine.EngineParallelEnv(scenario, n_cavs=n_cavs, version=version)
+    if backend != "highway-env":
+        raise ValueError(f"unknown backend {backend!r}; valid: {list(BACKENDS)}")
     import env as env_module
 
     return env_module.make_env(scenario, n_cavs=n_cavs, render_mode=render_mode, version=version)
 
 
+LEGACY_FIELDS = ("workers",)
+"""Args fields of runs trained before the lockstep trainer (issue 9): rollout worker processes."""
+
+
 def saved_args(config: dict) -> Args:
-    """Args of a saved run; runs saved before env_version existed were trained on v1."""
-    return Args(**{"env_version": "v1", **config})
+    """Args of a saved run; runs saved before env_version existed were trained on v1, runs saved
+    before the V2V channel existed (no channel_* fields) take the Args defaults: no channel; runs
+    of the multi-process trainer (a `workers` field) were collected on env.py (highway-env) with
+    batch_size steps in total per update."""
+    config = dict(config)
+    if "workers" in config:
+        config.setdefault("backend", "highway-env")
+        config.setdefault("streams", max(int(config["workers"] or 1), 1))
+    return Args(**{"env_version": "v1", **{k: v for k, v in config.items() if k not in LEGACY_FIELDS}})
+
+
+def trained_channel(config_args: dict) -> str:
+    """channel.channel_label of the channel a run was trained with ('none' for runs from before it)."""
+    import channel
+
+    a = dataclasses.asdict(saved_args(config_args))
+    return channel.channel_label(a["channel_loss"], a["channel_delay"], a["channel_model"], a["channel_burst_length"])
 
 
 def episode_seeds(run_seed: int, episode_index: int) -> tuple[int, int]:
@@ -306,9 +367,11 @@ def run_episode(env, model, env_seed: int, torch_seed: int, greedy: bool = False
       cav_rewards (T, N) float32     every CAV's reward, arrived ones included (infos["cav_rewards"])
       team_reward (T,) float32; tail_steps (T,) int64, tail_reward (T,) float32: nonzero at the last
                                  step of an episode that ended because every CAV arrived (env.py v2)
-      adjacency (T, R, N, N) bool  links used in each comm round (R = 0 for No-Comm)
+      adjacency (T, R, N, N) bool  links used (sent) in each comm round (R = 0 for No-Comm)
+      delivered (T, R, N, N) bool  links whose packet arrived (a V2V channel, channel.py; = adjacency without)
       draws dict[str, (T, ...)]  the model's out.draws, B axis removed, to replay the exact rollout
-      metrics dict               env.episode_metrics plus graph-density counts
+      metrics dict               env.episode_metrics plus graph-density counts, links delivered and bytes sent
+                                 (channel.round_bytes: one packet per link of the graph sent, float32)
     `on_step(env, t, out, comm_mask, active)`, if given, is called before each env.step (render).
     """
     torch.manual_seed(torch_seed)
@@ -317,7 +380,7 @@ def run_episode(env, model, env_seed: int, torch_seed: int, greedy: bool = False
     obs_dict, _ = env.reset(seed=env_seed)
     obs, valid = _stack_agents(obs_dict, agents, (obs_dim,), np.float32)
     record = {k: [] for k in ("active", "next_alive", "comm_mask", "actions", "log_prob", "rewards", "team_reward",
-                              "cav_rewards", "tail_steps", "tail_reward", "entropy", "value", "adjacency")}
+                              "cav_rewards", "tail_steps", "tail_reward", "entropy", "value", "adjacency", "delivered")}
     obs_list, valid_list, draws_list = [obs], [valid], []
     state = model.initial_state(1, len(agents))
     t = 0
@@ -348,6 +411,8 @@ def run_episode(env, model, env_seed: int, torch_seed: int, greedy: bool = False
             record["tail_reward"].append(np.float32(info.get("tail_reward", 0.0)))
             adj = [a[0].numpy() > 0.5 for a in out.adjacency]
             record["adjacency"].append(np.stack(adj) if adj else np.zeros((0, len(agents), len(agents)), dtype=bool))
+            got = adj if out.delivered is None else [a[0].numpy() > 0.5 for a in out.delivered]
+            record["delivered"].append(np.stack(got) if got else np.zeros((0, len(agents), len(agents)), dtype=bool))
             draws_list.append({k: v[0].numpy() for k, v in out.draws.items()})
             obs_list.append(obs)
             valid_list.append(valid)
@@ -356,15 +421,21 @@ def run_episode(env, model, env_seed: int, torch_seed: int, greedy: bool = False
     episode["obs"], episode["obs_valid"] = np.stack(obs_list), np.stack(valid_list)
     episode["draws"] = {k: np.stack([d[k] for d in draws_list]) for k in draws_list[0]}
     used, possible, outside = link_counts(episode["adjacency"], episode["comm_mask"])
+    delivered, _, _ = link_counts(episode["delivered"], episode["comm_mask"])
+    layout = model.payload_layout()  # what one agent sends per step, round by round (channel.py)
+    import channel
+
     metrics = dict(env.episode_metrics)
     metrics.update(links_used=int(used.sum()), links_possible=int(possible.sum() * used.shape[1]),
-                   links_outside_range=int(outside.sum()), comm_rounds=int(used.shape[1]))
+                   links_outside_range=int(outside.sum()), comm_rounds=int(used.shape[1]),
+                   links_delivered=int(delivered.sum()), payload_bytes=channel.bytes_per_agent_step(layout),
+                   bytes_sent=float((used * channel.round_bytes(layout, used.shape[1])).sum()))
     episode["metrics"] = metrics
     return episode
 
 
 # ----------------------------------------------------------------------------------------------
-# Workers: a multiprocessing Pool; each process keeps its env and a CPU copy of the model.
+# Evaluation workers (evaluate.py): a multiprocessing Pool; each keeps an env.py env and a model.
 # ----------------------------------------------------------------------------------------------
 _worker: dict = {}
 
@@ -374,7 +445,7 @@ def build_env_and_model(method: str, env_spec: dict, cfg_dict: dict, state_dict:
     import intnet
 
     env = make_env(env_spec["scenario"], n_cavs=env_spec.get("n_cavs"), render_mode=env_spec.get("render_mode"),
-                   version=env_spec.get("version", "v2"))
+                   version=env_spec.get("version", "v2"), backend=env_spec.get("backend", "highway-env"))
     agent = env.possible_agents[0]
     model = build_model(method, env.observation_space(agent).shape[0], env.action_space(agent).n, intnet.IntNetConfig(**cfg_dict))
     if state_dict is not None:
@@ -391,26 +462,6 @@ def init_worker(method: str, env_spec: dict, cfg_dict: dict, state_dict: Optiona
     _worker.update(env=env, model=model)
 
 
-def collect_share(task: tuple) -> list[dict]:
-    """IC3Net's scheme: play whole episodes until this worker's share of the batch's env steps.
-
-    task = (state_dict as numpy arrays, run seed, first episode index, index stride, step share).
-    This worker slot's episodes have indices first, first + stride, ... (stride = number of
-    worker slots), so every training episode index is used once and seeds depend only on it.
-    """
-    state_dict, run_seed, first_index, stride, share = task
-    model = _worker["model"]
-    model.load_state_dict({k: torch.from_numpy(v) for k, v in state_dict.items()})
-    episodes, steps, index = [], 0, first_index
-    while steps < share:
-        episode = run_episode(_worker["env"], model, *episode_seeds(run_seed, index))
-        episode["index"] = index
-        episodes.append(episode)
-        steps += len(episode["actions"])
-        index += stride
-    return episodes
-
-
 def eval_episode(task: tuple) -> dict:
     """Evaluation episode i with the worker's model (evaluate.py): seeds from eval_seeds(i)."""
     i, greedy = task
@@ -424,80 +475,89 @@ def numpy_state_dict(model) -> dict:
 
 
 # ----------------------------------------------------------------------------------------------
-# Learner: pad episodes, replay the forward pass with gradients, Eq. (7) + Eq. (6).
+# Rollout: B streams in lockstep, one batched forward per step, gradients kept.
 # ----------------------------------------------------------------------------------------------
-def pack_episodes(episodes: list[dict]) -> dict:
-    """Pack whole episodes end to end into rows of a (B, C, ...) batch for one batched replay.
+def make_envs(args: Args, n_envs: Optional[int] = None):
+    """The run's B envs (engine.make_batch): episode k of the run gets env seed episode_seeds(seed, k)."""
+    import engine
 
-    An episode of T steps takes T + 1 slots of a row: its T steps, then one "gap" slot where no
-    agent is active and whose observation is the episode's final one (the target of Eq. (6) at its
-    last step). The gap also stops the Monte-Carlo returns of one episode from reaching into the
-    next, and `starts` marks the slots where the recurrent state is reset to initial_state. Rows
-    are filled first-fit, longest episode first, with C = longest episode + 1, so the many short
-    episodes of early training share rows instead of each padding to the longest one.
+    return engine.make_batch(args.backend, args.scenario, n_envs or args.streams, seed=args.seed,
+                             episode_seed=lambda k: episode_seeds(args.seed, k)[0],
+                             n_cavs=args.n_agents, version=args.env_version)
 
-    Returns tensors: obs (B, C+1, N, O); active, next_alive, actions, log_prob, rewards, cav_rewards
-    (B, C, N); comm_mask (B, C, N, N); team_reward, tail_steps, tail_reward (B, C); running (B, C)
-    bool (a step of some episode, not a gap); starts (B, C) bool; draws {key: (B, C, ...)};
-    env_steps (int) and layout [(row, first slot)] per episode, in the order given.
+
+def restart_rows(state: dict, initial: dict, rows: Tensor) -> dict:
+    """The recurrent state with the rows where a new episode starts set back to initial_state."""
+    return {k: torch.where(rows.view(-1, *[1] * (v.dim() - 1)), initial[k], v) for k, v in state.items()}
+
+
+def collect_rollout(envs, model, quota: int) -> dict:
+    """One update's data: every stream plays whole episodes, back to back, until it has played at
+    least `quota` env steps, all B streams in lockstep (one batched forward for B*N agents per
+    step, with gradients); a stream that has its quota waits, masked, for the others. Every
+    stream starts the rollout at the first step of an episode and stops at the end of one.
+
+    Returns (B streams, T = steps of the longest stream, N CAVs, O obs size, R comm rounds):
+      log_prob, entropy, value (B, T, N) tensors with gradients; predicted (B, T, N, O) or None
+      obs (B, T, N, O)       the observation each decision was taken on
+      obs_next (B, T, N, O)  the observation after each step (Eq. 6's target); next_alive (B, T, N)
+                             acted at t and neither terminated nor gone after it
+      active (B, T, N)       acted at t; running (B, T) the stream played step t
+      ends (B, T)            step t was the last of an episode
+      actions (B, T, N); rewards (B, T, N) the acting CAVs' own rewards (PettingZoo's);
+      cav_rewards (B, T, N)  every CAV's reward, arrived ones included; team_reward (B, T)
+      tail_steps, tail_reward (B, T)   skipped steps of an all-arrived end (env.py v2) and their reward
+      comm_mask (B, T, N, N); adjacency (B, T, R, N, N) links used
+      episodes               env.py episode metrics of every episode that ended; env_steps (int)
     """
-    lengths = [len(e["actions"]) for e in episodes]
-    capacity = max(lengths) + 1
-    rows, layout = [], [None] * len(episodes)
-    for k in sorted(range(len(episodes)), key=lambda k: -lengths[k]):  # first-fit decreasing
-        need = lengths[k] + 1
-        row = next((r for r, used in enumerate(rows) if used + need <= capacity), None)
-        if row is None:
-            rows.append(0)
-            row = len(rows) - 1
-        layout[k] = (row, rows[row])
-        rows[row] += need
-    B = len(rows)
-
-    def pack(get, extra=0):
-        arrays = [get(e) for e in episodes]
-        out = np.zeros((B, capacity + extra) + arrays[0].shape[1:], dtype=arrays[0].dtype)
-        for (row, first), a in zip(layout, arrays):
-            out[row, first: first + len(a)] = a
-        return torch.from_numpy(out)
-
-    keys = ("active", "next_alive", "comm_mask", "actions", "log_prob", "rewards", "team_reward", "cav_rewards",
-            "tail_steps", "tail_reward")
-    batch = {k: pack(lambda e, k=k: e[k]) for k in keys}
-    batch["running"] = pack(lambda e: np.ones(len(e["actions"]), dtype=bool))  # the episode's own steps
-    batch["obs"] = pack(lambda e: e["obs"], extra=1)  # T + 1 observations: the last lands in the gap slot
-    batch["draws"] = {k: pack(lambda e, k=k: e["draws"][k]) for k in episodes[0]["draws"]}
-    starts = np.zeros((B, capacity), dtype=bool)
-    for row, first in layout:
-        starts[row, first] = True
-    batch["starts"] = torch.from_numpy(starts)
-    batch["env_steps"], batch["layout"] = sum(lengths), layout
-    return batch
-
-
-def replay(model, batch: dict):
-    """Recompute the rollout's forward pass with gradients, all rows at once, draws replayed.
-
-    The recurrent state is reset to model.initial_state wherever an episode starts in a row.
-    Returns (B, C, N) log_prob, entropy, value and (B, C, N, O) predicted next obs (or None).
-    """
-    B, C, N = batch["active"].shape
+    B, N = envs.n_envs, envs.n_agents
     initial = model.initial_state(B, N)
     state = initial
-    log_prob, entropy, value, predicted = [], [], [], []
-    for t in range(C):
-        if t > 0 and batch["starts"][:, t].any():  # a new episode begins in some rows: fresh state there
-            reset = batch["starts"][:, t]
-            state = {k: torch.where(reset.view(-1, *[1] * (v.dim() - 1)), initial[k], v) for k, v in state.items()}
-        out, state = model(batch["obs"][:, t], state, batch["comm_mask"][:, t], batch["active"][:, t],
-                           draws={k: v[:, t] for k, v in batch["draws"].items()})
-        log_prob.append(out.log_prob)
-        entropy.append(out.entropy)
-        value.append(out.value)
+    obs = torch.from_numpy(envs.obs.copy())
+    steps = np.zeros(B, dtype=np.int64)
+    running = np.ones(B, dtype=bool)
+    record, outputs, episodes = {}, {"log_prob": [], "entropy": [], "value": [], "predicted": []}, []
+
+    def keep(key, value):
+        record.setdefault(key, []).append(value)
+
+    while running.any():
+        active = envs.active & running[:, None]
+        comm = envs.comm.copy()
+        out, state = model(obs, state, torch.from_numpy(comm), torch.from_numpy(active))
+        actions = out.action.numpy()
+        res = envs.step(actions, running)
+        for key in ("log_prob", "entropy", "value"):
+            outputs[key].append(getattr(out, key))
         if out.predicted_next_obs is not None:
-            predicted.append(out.predicted_next_obs)
-    stack = lambda xs: torch.stack(xs, dim=1)  # noqa: E731
-    return stack(log_prob), stack(entropy), stack(value), (stack(predicted) if predicted else None)
+            outputs["predicted"].append(out.predicted_next_obs)
+        keep("obs", obs.numpy())
+        keep("active", active)
+        keep("running", running.copy())
+        keep("ends", res.done.copy())
+        keep("next_alive", res.acting & ~(res.terminated[:, None] | res.arrived))
+        keep("obs_next", res.final_obs)
+        keep("actions", actions.astype(np.int64))
+        keep("rewards", np.where(res.acting, res.rewards, 0.0).astype(np.float32))
+        keep("cav_rewards", np.where(running[:, None], res.rewards, 0.0).astype(np.float32))
+        keep("team_reward", res.team_reward.astype(np.float32))
+        keep("tail_steps", res.tail_steps.astype(np.int64))
+        keep("tail_reward", np.where(res.tail_steps > 0, res.tail_reward, 0.0).astype(np.float32))
+        keep("comm_mask", comm & running[:, None, None])
+        adjacency = [a.detach().numpy() > 0.5 for a in out.adjacency]
+        keep("adjacency", np.stack(adjacency, 1) if adjacency else np.zeros((B, 0, N, N), dtype=bool))
+        episodes += [metrics for _, metrics in res.episodes]
+        steps += running
+        running &= ~(res.done & (steps >= quota))
+        obs = torch.from_numpy(res.obs)
+        if res.done.any():  # new episodes start in those rows: fresh recurrent state there
+            state = restart_rows(state, model.initial_state(B, N), torch.from_numpy(res.done))
+    rollout = {k: torch.from_numpy(np.stack(v, axis=1)) for k, v in record.items()}
+    for key in ("log_prob", "entropy", "value"):
+        rollout[key] = torch.stack(outputs[key], dim=1)
+    rollout["predicted"] = torch.stack(outputs["predicted"], dim=1) if outputs["predicted"] else None
+    rollout["episodes"], rollout["env_steps"] = episodes, int(steps.sum())
+    return rollout
 
 
 def tail_value(tail_steps, tail_reward, gamma: float):
@@ -511,13 +571,15 @@ def tail_value(tail_steps, tail_reward, gamma: float):
     return tail_reward * (1 - gamma**tail_steps) / (1 - gamma)
 
 
-def credited_returns(rewards, active, running, tail_steps, tail_reward, gamma: float, credit: str = "episode"):
+def credited_returns(rewards, active, running, tail_steps, tail_reward, gamma: float, credit: str = "episode",
+                     ends=None):
     """R_i^t of Eq. (7): the discounted return credited to agent i's action at step t.
 
     rewards (B, T, N): what agent i is paid at each step (the team reward broadcast, or its own);
     active (B, T, N): agent acted; running (B, T): a step of an episode (False in gaps);
     tail_steps, tail_reward (B, T): nonzero at an episode's last step when it ended early because
-    every CAV arrived. -> (B, T, N)
+    every CAV arrived; ends (B, T), optional: the last step of each episode, where a row holds
+    episodes back to back (a stream of collect_rollout). -> (B, T, N)
 
     credit="episode" (v2): the return runs to the end of the *episode*, not to the agent's own
     arrival, so it includes what the agent (or the team) earns after the agent has arrived, plus
@@ -528,17 +590,17 @@ def credited_returns(rewards, active, running, tail_steps, tail_reward, gamma: f
 
     if credit == "own":
         mask = active.float()
-        return intnet.discounted_returns(rewards * mask, mask, gamma)
+        return intnet.discounted_returns(rewards * mask, mask, gamma, ends)
     mask = running.float()[:, :, None].expand_as(rewards)
     # The skipped steps enter as a terminal value folded into the last step's reward:
     # R_{T-1} = r_{T-1} + gamma * V_tail, exactly as if the episode had run on to the step limit.
     rewards = rewards + gamma * tail_value(tail_steps, tail_reward, gamma)[:, :, None]
-    return intnet.discounted_returns(rewards * mask, mask, gamma)
+    return intnet.discounted_returns(rewards * mask, mask, gamma, ends)
 
 
 def episode_returns(batch: dict, reward_type: str, env_version: str, gamma: float):
-    """The returns R_i^t the trainer credits to each action (Eq. 7), for a packed batch or one
-    recorded episode with a leading row axis (tensors as pack_episodes returns them).
+    """The returns R_i^t the trainer credits to each action (Eq. 7), for a rollout (streams of
+    episodes back to back, collect_rollout) or one recorded episode with a leading row axis.
 
     Which reward: "team" = infos["team_reward"] broadcast to every agent; "individual" = each
     agent's own, i.e. the PettingZoo rewards under v1 and every CAV's reward, arrived ones
@@ -553,7 +615,8 @@ def episode_returns(batch: dict, reward_type: str, env_version: str, gamma: floa
     else:  # per-agent rewards of every CAV, arrived ones included (they keep earning)
         rewards = batch["cav_rewards"]
     credit = "own" if env_version == "v1" else "episode"
-    return credited_returns(rewards, active, batch["running"], batch["tail_steps"], batch["tail_reward"], gamma, credit)
+    return credited_returns(rewards, active, batch["running"], batch["tail_steps"], batch["tail_reward"], gamma, credit,
+                            batch.get("ends"))
 
 
 def explained_variance(value, returns, mask) -> float:
@@ -566,22 +629,21 @@ def explained_variance(value, returns, mask) -> float:
     return float(1.0 - (r - v).var() / r.var())
 
 
-def compute_losses(model, batch: dict, args: Args) -> dict:
-    """Eq. (7) actor-critic loss (+ Eq. (6) observation-prediction loss when the model predicts)."""
+def compute_losses(rollout: dict, reward_type: str, args: Args) -> dict:
+    """Eq. (7) actor-critic loss (+ Eq. (6) observation-prediction loss when the model predicts),
+    on a rollout of collect_rollout (or any dict with its keys)."""
     import intnet
 
-    log_prob, entropy, value, predicted = replay(model, batch)
-    mask = batch["active"].float()
-    returns = episode_returns(batch, model.reward_type, args.env_version, args.gamma)
-    ac_loss = intnet.actor_critic_loss(log_prob, value, returns, mask, args.value_coeff)
-    losses = {"ac_loss": ac_loss, "entropy": (entropy * mask).sum() / mask.sum().clamp(min=1),
-              "explained_variance": explained_variance(value, returns, mask)}
+    mask = rollout["active"].float()
+    returns = episode_returns(rollout, reward_type, args.env_version, args.gamma)
+    ac_loss = intnet.actor_critic_loss(rollout["log_prob"], rollout["value"], returns, mask, args.value_coeff)
+    losses = {"ac_loss": ac_loss, "entropy": (rollout["entropy"] * mask).sum() / mask.sum().clamp(min=1),
+              "explained_variance": explained_variance(rollout["value"], returns, mask)}
     loss = ac_loss - args.entropy_coeff * losses["entropy"]
-    if predicted is not None:  # f_obs against the real next observation, where one exists
-        losses["obs_loss"] = intnet.obs_prediction_loss(predicted, batch["obs"][:, 1:], batch["next_alive"])
+    if rollout.get("predicted") is not None:  # f_obs against the real next observation, where one exists
+        losses["obs_loss"] = intnet.obs_prediction_loss(rollout["predicted"], rollout["obs_next"], rollout["next_alive"])
         loss = loss + args.obs_loss_coeff * losses["obs_loss"]
     losses["loss"] = loss
-    losses["replay_logprob_err"] = ((log_prob.detach() - batch["log_prob"]).abs() * mask).max()
     return losses
 
 
@@ -602,6 +664,9 @@ def default_run_name(args: Args, default_n_cavs: int) -> str:
         variant += f"-H{args.horizon}"
     if args.no_scheduler:
         variant += "-nosched"
+    channel = trained_channel(dataclasses.asdict(args))
+    if channel != "none":  # e.g. merge__intnet-p0.2__0
+        variant += f"-{channel}"
     return f"{args.scenario}__{args.method}{variant}__{args.seed}"
 
 
@@ -631,34 +696,37 @@ def load_checkpoint(path: str) -> dict:
 
 CSV_FIELDS = ["update", "episodes", "env_steps", "wall_s", "arrival_rate", "collision_rate", "team_return",
               "episode_len", "loss", "ac_loss", "obs_loss", "entropy", "explained_variance", *ACTION_SHARE_FIELDS, "grad_norm", "graph_density",
-              "graph_density_step_mean", "links_outside_range", "replay_logprob_err", "collect_s", "learn_s",
+              "graph_density_step_mean", "links_outside_range", "collect_s", "learn_s",
               "episodes_per_s", "env_steps_per_s"]
 
 
-def update_stats(episodes: list[dict]) -> dict:
-    """Per-update metrics: arrival/collision rates (%), team return, graph density.
+def update_stats(rollout: dict) -> dict:
+    """Per-update metrics: arrival/collision rates (%), team return and length of the episodes that
+    ended, graph density, action shares.
 
     graph_density: links received / possible directed links (active, in-range pairs), pooled over
-    every step and round of the update's episodes; graph_density_step_mean: the same ratio per
-    (episode, step, round) with at least one possible link, averaged. NaN for No-Comm.
+    every step and round of the rollout; graph_density_step_mean: the same ratio per (stream, step,
+    round) with at least one possible link, averaged. NaN for No-Comm.
     """
-    metrics = [e["metrics"] for e in episodes]
-    used = sum(m["links_used"] for m in metrics)
-    possible = sum(m["links_possible"] for m in metrics)
-    ratios = []
-    for e in episodes:
-        u, p, _ = link_counts(e["adjacency"], e["comm_mask"])
-        if u.shape[1]:
-            ratios.extend((u[p > 0] / p[p > 0, None]).ravel().tolist())
+    metrics = rollout["episodes"]
+    adjacency = rollout["adjacency"].numpy()                       # (B, T, R, N, N)
+    comm = rollout["comm_mask"].numpy()                            # (B, T, N, N)
+    B, T, R, N, _ = adjacency.shape
+    used, possible, outside = link_counts(adjacency.reshape(B * T, R, N, N), comm.reshape(B * T, N, N))
+    keep = possible > 0
+    ratios = (used[keep] / possible[keep, None]).ravel() if R else np.zeros(0)
+    shares = np.bincount(rollout["actions"].numpy()[rollout["active"].numpy()], minlength=len(ACTION_NAMES))
+    shares = shares[: len(ACTION_NAMES)] / max(shares.sum(), 1)
+    mean = lambda key: float(np.mean([m[key] for m in metrics])) if metrics else float("nan")  # noqa: E731
     return {
-        "arrival_rate": 100.0 * np.mean([m["arrived_all"] for m in metrics]),
-        "collision_rate": 100.0 * np.mean([m["collided"] for m in metrics]),
-        "team_return": float(np.mean([m["team_return"] for m in metrics])),
-        "episode_len": float(np.mean([m["steps"] for m in metrics])),
-        "graph_density": used / possible if possible and metrics[0]["comm_rounds"] else float("nan"),
-        "graph_density_step_mean": float(np.mean(ratios)) if ratios else float("nan"),
-        "links_outside_range": sum(m["links_outside_range"] for m in metrics),
-        **action_shares(episodes),
+        "arrival_rate": 100.0 * mean("arrived_all"),
+        "collision_rate": 100.0 * mean("collided"),
+        "team_return": mean("team_return"),
+        "episode_len": mean("steps"),
+        "graph_density": float(used.sum() / (possible.sum() * R)) if R and possible.sum() else float("nan"),
+        "graph_density_step_mean": float(ratios.mean()) if len(ratios) else float("nan"),
+        "links_outside_range": int(outside.sum()),
+        **{field: float(share) for field, share in zip(ACTION_SHARE_FIELDS, shares)},
     }
 
 
@@ -684,9 +752,10 @@ def discounted_team_return(episode: dict, gamma: float) -> float:
 def throughput(progress_csv: str, skip_updates: int = 1) -> dict:
     """Training throughput of a run from its progress.csv (for bench.py and the README).
 
-    Skips the first `skip_updates` updates (they include the worker processes' start-up).
+    Skips the first `skip_updates` updates (they include start-up and numba's first compilation).
     env_steps_per_s: env steps / wall time (collection, learning, logging, checkpoints all in);
-    learn_fraction: learning time (packing, forward, backward, optimiser) / wall time.
+    learn_fraction: learning time (losses, backward pass, optimiser step) / wall time; the forward
+    pass runs during the rollout (collect_s).
     """
     with open(progress_csv) as fh:
         rows = list(csv.DictReader(fh))
@@ -709,9 +778,9 @@ class NonFiniteLoss(RuntimeError):
 class _StopRequest:
     """Ctrl-C / SIGTERM handler that stops at a safe point.
 
-    An exception raised asynchronously inside multiprocessing's waiting code can deadlock the pool's
-    shutdown, so the first signal only sets `requested`; the loop raises KeyboardInterrupt itself while
-    it waits for the workers or right after an update. A second signal stops at once.
+    The first signal only sets `requested`; the loop raises KeyboardInterrupt itself right after the
+    update in progress, where the state is consistent and a checkpoint can record it. A second signal
+    stops at once (the last checkpoint is kept).
     """
 
     def __init__(self):
@@ -771,7 +840,6 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
     obs_dim, n_actions = int(probe.observation_space(agent0).shape[0]), int(probe.action_space(agent0).n)
     n_agents = len(probe.possible_agents)
     probe.close()
-    workers = args.workers or available_cores()
     if ckpt is not None:
         run_dir = os.path.dirname(os.path.abspath(args.resume)) if os.path.isfile(args.resume) else os.path.abspath(args.resume)
     else:
@@ -794,14 +862,22 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
     cfg = model_config(args)
     model = build_model(args.method, obs_dim, n_actions, cfg)
     optimizer = make_optimizer(model, args)
-    progress = dict(episodes=0, updates=0, env_steps=0, wall_s=0.0, slot_episodes=[0] * workers)
+    envs = make_envs(args)  # the B streams; every update starts each one at a fresh episode
+    progress = dict(episodes=0, updates=0, env_steps=0, wall_s=0.0, episodes_started=0, stream_episodes=None)
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
-        progress = ckpt["progress"]
+        progress = {**progress, **ckpt["progress"]}
         set_rng_states(ckpt["rng"])
-        workers = len(progress["slot_episodes"])  # episode indices interleave over the saved slot count
-    config = {"args": dataclasses.asdict(args), "model_config": dataclasses.asdict(cfg), "workers": workers,
+    if progress["stream_episodes"] is None:  # a new run (or one of the multi-process trainer): next seeds
+        if progress["episodes"]:
+            print(f"train.py: note: {args.resume} was trained by the multi-process trainer; it continues with "
+                  f"fresh episode seeds from episode {progress['episodes']}", file=sys.stderr)
+        envs._episodes_started = progress["episodes"]
+        envs.reset()
+    else:  # exactly where the checkpoint was: each stream restarts its (unplayed) current episode
+        envs.restart(progress["stream_episodes"], progress["episodes_started"])
+    config = {"args": dataclasses.asdict(args), "model_config": dataclasses.asdict(cfg),
               "obs_dim": obs_dim, "n_actions": n_actions, "n_agents": n_agents, "model_class": ".".join(METHODS[args.method]),
               "reward_type": model.reward_type, "torch": torch.__version__}
     with open(os.path.join(run_dir, "config.json"), "w") as fh:
@@ -833,9 +909,6 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
 
     from tqdm import tqdm
 
-    pool = multiprocessing.get_context("spawn").Pool(
-        workers, initializer=init_worker, initargs=(args.method, env_kwargs(args), dataclasses.asdict(cfg)))
-    shares = [args.batch_size // workers + (w < args.batch_size % workers) for w in range(workers)]
     recent = deque(maxlen=100)  # episode metrics for the live progress bar
     bar = tqdm(total=args.episodes, initial=min(progress["episodes"], args.episodes), unit="ep", dynamic_ncols=True,
                desc=f"{args.scenario}/{args.method}/s{args.seed}")
@@ -845,23 +918,18 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
     status = 0
     try:
         while progress["episodes"] < args.episodes:
-            # 1. Collect: every worker slot plays whole episodes until its share of batch_size steps.
+            # 1. Collect: the B streams in lockstep, whole episodes until each has batch_size steps.
             t0 = time.time()
-            weights = numpy_state_dict(model)
-            tasks = [(weights, args.seed, progress["slot_episodes"][w] * workers + w, workers, shares[w]) for w in range(workers)]
-            pending = pool.map_async(collect_share, tasks, chunksize=1)
-            while not pending.ready():
-                pending.wait(0.2)
-                stop.check()
-            per_slot = pending.get()
-            episodes = [e for slot in per_slot for e in slot]
-            t1 = time.time()
-
-            # 2. Learn: one A2C step on the whole batch (Eq. 7 + Eq. 6).
             in_update = True
             model.train()
-            batch = pack_episodes(episodes)
-            losses = compute_losses(model, batch, args)
+            update_seed = np.random.SeedSequence([args.seed, UPDATE_WORD, progress["updates"]]).generate_state(1)[0]
+            torch.manual_seed(int(update_seed))  # this update's sampling (actions, Gumbel noise, channel)
+            rollout = collect_rollout(envs, model, args.batch_size)
+            episodes = rollout["episodes"]
+            t1 = time.time()
+
+            # 2. Learn: one A2C step on the whole rollout (Eq. 7 + Eq. 6).
+            losses = compute_losses(rollout, model.reward_type, args)
             loss = losses["loss"]
             if args.debug_nan_at_update == progress["updates"] + 1:
                 loss = loss * float("nan")
@@ -874,30 +942,31 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
             if not torch.isfinite(grad_norm):
                 raise NonFiniteLoss(f"gradient norm is {grad_norm.item()} at update {progress['updates'] + 1}")
             optimizer.step()
-            for w, slot in enumerate(per_slot):
-                progress["slot_episodes"][w] += len(slot)
             progress["updates"] += 1
             progress["episodes"] += len(episodes)
-            progress["env_steps"] += batch["env_steps"]
+            progress["env_steps"] += rollout["env_steps"]
+            progress["stream_episodes"] = envs.episode_index.tolist()  # each stream's next, unplayed episode
+            progress["episodes_started"] = int(envs._episodes_started)
             progress["wall_s"] = start_wall + time.time() - start
             t2 = time.time()
 
             # 3. Log: CSV row, TensorBoard scalars, progress bar.
-            stats = update_stats(episodes)
+            stats = update_stats(rollout)
             row = {"update": progress["updates"], "episodes": progress["episodes"], "env_steps": progress["env_steps"],
                    "wall_s": round(progress["wall_s"], 3), **stats,
                    "obs_loss": float("nan"), **{k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in losses.items()},
                    "grad_norm": float(grad_norm), "collect_s": round(t1 - t0, 4), "learn_s": round(t2 - t1, 4),
-                   "episodes_per_s": len(episodes) / (t2 - t0), "env_steps_per_s": batch["env_steps"] / (t2 - t0)}
+                   "episodes_per_s": len(episodes) / (t2 - t0), "env_steps_per_s": rollout["env_steps"] / (t2 - t0)}
             with open(csv_path, "a", newline="") as fh:
                 csv.DictWriter(fh, CSV_FIELDS).writerow({k: row[k] for k in CSV_FIELDS})
             if tb is not None:
                 for k in CSV_FIELDS[4:]:
                     if not (isinstance(row[k], float) and math.isnan(row[k])):
                         tb.add_scalar(f"train/{k}", row[k], progress["episodes"])
+            del rollout, losses, loss  # the rollout's autograd graph
             in_update = False  # only now is the update complete, logs included: a checkpoint may record it
             stop.check()
-            recent.extend(e["metrics"] for e in episodes)
+            recent.extend(episodes)
             bar.update(min(progress["episodes"], args.episodes) - bar.n)
             bar.set_postfix({"ep/s": f"{len(episodes) / (t2 - t0):.1f}",
                              "arrive%": f"{100 * np.mean([m['arrived_all'] for m in recent]):.0f}",
@@ -924,8 +993,6 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
         status = EXIT_INTERRUPTED
     finally:
         bar.close()
-        pool.terminate()
-        pool.join()
         for sig, handler in previous_handlers.items():
             signal.signal(sig, handler)
         if tb is not None:

@@ -15,7 +15,7 @@ sys.path.insert(0, str(ROOT))
 import evaluate  # noqa: E402
 import train  # noqa: E402
 
-TINY = ["--scenario", "intersection", "--batch-size", "20", "--episodes", "3", "--no-tensorboard"]
+TINY = ["--scenario", "intersection", "--batch-size", "10", "--episodes", "3", "--no-tensorboard"]
 
 
 def run_script(script, *flags, timeout=300):
@@ -24,10 +24,10 @@ def run_script(script, *flags, timeout=300):
 
 @pytest.fixture(scope="module")
 def runs_dir(tmp_path_factory):
-    """Two tiny training runs (IntNet with 2 workers, IC3Net with 1) written by train.py."""
+    """Two tiny training runs (IntNet with 2 streams, IC3Net with 1) written by train.py."""
     out = tmp_path_factory.mktemp("runs")
-    for method, workers in (("intnet", "2"), ("ic3net", "1")):
-        result = run_script("train.py", *TINY, "--method", method, "--workers", workers, "--out", str(out))
+    for method, streams in (("intnet", "2"), ("ic3net", "1")):
+        result = run_script("train.py", *TINY, "--method", method, "--streams", streams, "--out", str(out))
         assert result.returncode == 0, result.stderr
     return out
 
@@ -137,7 +137,7 @@ def fake_result(scenario, method, seed, arrival, n_agents=None, horizon=2, sched
             "n_agents": n_agents or evaluate.default_n(scenario), "horizon": horizon, "scheduler": scheduler,
             "trained_episodes": 1000, "mode": "sampled", "episodes": 100, "eval_seeds": "", "arrival_rate": arrival,
             "collision_rate": 100.0 - arrival, "team_return": 0.0, "graph_density": density, "links_outside_range": 0,
-            "env_version": "v2", "per_episode": [{"arrived_all": i < arrival} for i in range(100)]}
+            "payload_bytes": 3152, "fleet_bytes_per_step": 1000.0, "env_version": "v2", "per_episode": [{"arrived_all": i < arrival} for i in range(100)]}
 
 
 def fake_reference(policy, arrival, scenario="highway"):
@@ -179,7 +179,8 @@ def test_tables_are_built_from_whatever_runs_exist(tmp_path):
     fig8 = (tmp_path / "fig8_horizon.md").read_text()
     assert "| 2 | 85.0 ± 7.1 (n=2) |" in fig8 and "| 4 | 50.0 (n=1) |" in fig8 and "H=6" in fig8
     table3 = (tmp_path / "table3_scheduler.md").read_text()
-    assert "| No Scheduler | 1.00 (n=1) | 70.0 (n=1) |" in table3 and "missing runs: Scheduler" in table3
+    assert "| No Scheduler | 1.00 (n=1) | 3152 (n=1) | 1000 (n=1) | 70.0 (n=1) |" in table3  # density, bytes, success
+    assert "missing runs: Scheduler" in table3
     table2 = (tmp_path / "table2_scalability.md").read_text()
     assert "| 8 | - | 40.0 (n=1) |" in table2
 

@@ -1,10 +1,11 @@
-"""train.compute_losses on a hand-built two-episode batch, against a hand calculation (§III-C).
+"""train.compute_losses on a hand-built two-episode rollout, against a hand calculation (§III-C).
 
 Two episodes of N = 2 CAVs, gamma = 0.5, v2 rules (env.py): the return R_i^t runs to the end of
 the episode (an arrived CAV keeps earning 1 per step), and an all-arrived end adds the discounted
-value of the skipped steps. The model's own outputs (log-probs, values, f_obs predictions) come from
-rolling each episode out on its own; everything else (rewards, returns, masks, targets) is written
-out here by hand.
+value of the skipped steps. The two episodes follow each other in one stream, as the trainer's
+lockstep rollout records them. The model's own outputs (log-probs, values, f_obs predictions) come
+from rolling each episode out on its own; everything else (rewards, returns, masks, targets) is
+written out here by hand.
 
   episode A, 3 steps, ends at the step limit (truncated):
       cav_0 drives (0.5), arrives at t = 1 (1.0), earns 1.0 at t = 2 while inactive
@@ -12,7 +13,6 @@ out here by hand.
   episode B, 2 steps, ends because both CAVs arrive at t = 1; 3 steps skipped, each worth 1.0
 """
 
-import numpy as np
 import pytest
 import torch
 
@@ -52,37 +52,42 @@ RETURNS = {
 }
 
 
-def hand_built_episodes(model, seed=0):
-    """The two episodes as run_episode records them, with random observations and comm masks; the
-    draws (actions, Gumbel noise) come from rolling each one out with `model`."""
+def hand_built_rollout(model, seed=0):
+    """The two episodes back to back in one stream (B = 1), as collect_rollout records them, with
+    random observations and comm masks; the model's outputs come from rolling each episode out with
+    `model` from a fresh state. Returns (rollout, per-episode list of (obs, active, next_alive, outs))."""
     g = torch.Generator().manual_seed(seed)
-    episodes = []
+    parts, pieces = [], []
     for spec in EPISODES.values():
         T = len(spec["active"])
-        active = np.array(spec["active"], bool)
+        active = torch.tensor(spec["active"], dtype=torch.bool)
+        next_alive = torch.tensor(spec["next_alive"], dtype=torch.bool)
         obs = torch.randn(T + 1, N, O, generator=g)
-        obs[1:][~torch.as_tensor(spec["next_alive"], dtype=torch.bool)] = 0.0  # no observation once gone
-        comm_mask = np.tile(~np.eye(N, dtype=bool), (T, 1, 1))
-        with torch.no_grad():
-            outs = run_steps(model, obs[None, :T], torch.as_tensor(comm_mask)[None], torch.as_tensor(active)[None])
-        team = np.array(spec["cav_rewards"], np.float32).mean(-1)
-        episodes.append(dict(
-            obs=obs.numpy(), active=active, next_alive=np.array(spec["next_alive"], bool), comm_mask=comm_mask,
-            actions=np.stack([o.action[0].numpy() for o in outs]),
-            log_prob=np.stack([o.log_prob[0].numpy() for o in outs]),
-            rewards=np.array(spec["rewards"], np.float32), cav_rewards=np.array(spec["cav_rewards"], np.float32),
-            team_reward=team, tail_steps=np.array(spec["tail_steps"], np.int64),
-            tail_reward=np.array(spec["tail_reward"], np.float32),
-            draws={k: np.stack([o.draws[k][0].numpy() for o in outs]) for k in outs[0].draws},
+        obs[1:][~next_alive] = 0.0  # no observation once gone
+        comm_mask = ~torch.eye(N, dtype=torch.bool).expand(T, N, N)
+        outs = run_steps(model, obs[None, :T], comm_mask[None], active[None])
+        cav = torch.tensor(spec["cav_rewards"], dtype=torch.float32)
+        parts.append(dict(
+            active=active, next_alive=next_alive, obs_next=obs[1:], comm_mask=comm_mask,
+            actions=torch.stack([o.action[0] for o in outs]),
+            rewards=torch.tensor(spec["rewards"], dtype=torch.float32), cav_rewards=cav, team_reward=cav.mean(-1),
+            tail_steps=torch.tensor(spec["tail_steps"]), tail_reward=torch.tensor(spec["tail_reward"], dtype=torch.float32),
+            running=torch.ones(T, dtype=torch.bool), ends=torch.arange(T) == T - 1,
+            log_prob=torch.stack([o.log_prob[0] for o in outs]), entropy=torch.stack([o.entropy[0] for o in outs]),
+            value=torch.stack([o.value[0] for o in outs]),
+            predicted=(torch.stack([o.predicted_next_obs[0] for o in outs]) if outs[0].predicted_next_obs is not None else None),
         ))
-    return episodes
+        pieces.append((obs, active, next_alive, outs))
+    rollout = {k: (None if parts[0][k] is None else torch.cat([p[k] for p in parts])[None]) for k in parts[0]}
+    return rollout, pieces
 
 
 @pytest.mark.parametrize("method, reward_type", [("intnet", "team"), ("magic", "individual")])
 def test_compute_losses_equals_the_hand_calculation(method, reward_type):
     """Eq. (7) with the method's reward (IntNet: team, MAGIC: individual) and v2 returns, summed over
     active agent-steps / 5 env steps; plus, for IntNet, Eq. (6): f_obs(o^t, a^t) against o^{t+1}, averaged
-    over the 6 agent-steps that have a real next observation (next_alive: 4 in A, 2 in B); no entropy term by default."""
+    over the 6 agent-steps that have a real next observation (next_alive: 4 in A, 2 in B); no entropy term
+    by default. The two episodes share one stream: a return that ran on from A into B would be wrong."""
     torch.manual_seed(0)
     args = train.Args(method=method, gamma=GAMMA)
     cfg = train.model_config(args)
@@ -91,25 +96,21 @@ def test_compute_losses_equals_the_hand_calculation(method, reward_type):
     if method == "intnet":  # a random last layer, so f_obs's prediction differs from o^t
         with torch.no_grad():
             model.obs_predictor.net[-1].weight.normal_(0.0, 0.3)
-    episodes = hand_built_episodes(model)
-    losses = train.compute_losses(model, train.pack_episodes(episodes), args)
+    rollout, pieces = hand_built_rollout(model)
+    losses = train.compute_losses(rollout, model.reward_type, args)
 
-    # The hand calculation, episode by episode, on the model's outputs of each episode rolled out alone.
+    # The hand calculation, episode by episode, on the model's outputs of each episode.
     policy, value_sq, obs_sq, obs_count = 0.0, 0.0, 0.0, 0
-    for name, e in zip(EPISODES, episodes):
-        T = len(e["actions"])
-        outs = run_steps(model, torch.from_numpy(e["obs"])[None, :T], torch.from_numpy(e["comm_mask"])[None],
-                         torch.from_numpy(e["active"])[None],
-                         draws=[{k: torch.from_numpy(v[t])[None] for k, v in e["draws"].items()} for t in range(T)])
+    for name, (obs, active, next_alive, outs) in zip(EPISODES, pieces):
         for t, out in enumerate(outs):
             for i in range(N):
                 R = RETURNS[reward_type][name][t][i]
                 V, log_pi = out.value[0, i].item(), out.log_prob[0, i].item()
-                if e["active"][t, i]:
+                if active[t, i]:
                     policy += -(R - V) * log_pi
                     value_sq += (R - V) ** 2
-                if e["next_alive"][t, i] and method == "intnet":
-                    target = torch.from_numpy(e["obs"][t + 1, i])  # Eq. (6): the NEXT observation
+                if next_alive[t, i] and method == "intnet":
+                    target = obs[t + 1, i]  # Eq. (6): the NEXT observation
                     obs_sq += (out.predicted_next_obs[0, i] - target).pow(2).mean().item()
                     obs_count += 1
     env_steps = 3 + 2
@@ -124,4 +125,3 @@ def test_compute_losses_equals_the_hand_calculation(method, reward_type):
         assert "obs_loss" not in losses
     assert args.entropy_coeff == 0.0 and args.obs_loss_coeff == 1.0
     assert losses["loss"].item() == pytest.approx(expected, rel=1e-5, abs=1e-6)  # L_AC (+ L_obs), nothing else
-    assert losses["replay_logprob_err"].item() < 1e-5

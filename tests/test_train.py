@@ -1,7 +1,7 @@
 """train.py: the real script on tiny budgets (subprocess), plus the properties the trainer relies on.
 
-Tiny runs use the intersection (episodes of at most 15 steps) with --batch-size 20, so an update
-is about two episodes and a whole run takes seconds.
+Tiny runs use the intersection (episodes of at most 15 steps) with 2 streams and --batch-size 10, so
+an update is about two episodes per stream and a whole run takes seconds.
 """
 
 import csv
@@ -22,7 +22,7 @@ sys.path.insert(0, str(ROOT))
 
 import train  # noqa: E402
 
-TINY = ["--scenario", "intersection", "--batch-size", "20", "--no-tensorboard"]
+TINY = ["--scenario", "intersection", "--batch-size", "10", "--streams", "2", "--no-tensorboard"]
 TIMING_COLUMNS = {"wall_s", "collect_s", "learn_s", "episodes_per_s", "env_steps_per_s"}
 
 
@@ -70,7 +70,7 @@ def test_unsupported_cav_count_exit_2(tmp_path):
 def test_help_documents_every_flag():
     result = run_train("--help")
     assert result.returncode == 0
-    for flag in ("--scenario", "--method", "--seed", "--episodes", "--workers", "--horizon", "--no-scheduler",
+    for flag in ("--scenario", "--method", "--seed", "--episodes", "--streams", "--backend", "--horizon", "--no-scheduler",
                  "--n-agents", "--out", "--resume", "--batch-size", "--lr", "--debug-nan-at-update"):
         assert flag in result.stdout
     assert "10**9" in result.stdout  # the training / evaluation seed split is stated
@@ -81,10 +81,10 @@ def test_help_documents_every_flag():
 # ---------------------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
 def short_run(tmp_path_factory):
-    """4-episode IntNet run with 2 workers, checkpoint every 2 episodes, TensorBoard on."""
+    """4-episode IntNet run with 2 streams, checkpoint every 2 episodes, TensorBoard on."""
     out = tmp_path_factory.mktemp("short")
     flags = [f for f in TINY if f != "--no-tensorboard"]
-    result = run_train(*flags, "--episodes", "4", "--workers", "2", "--checkpoint-every", "2", "--out", str(out))
+    result = run_train(*flags, "--episodes", "4", "--checkpoint-every", "2", "--out", str(out))
     assert result.returncode == 0, result.stderr
     return out / "intersection__intnet__0"
 
@@ -93,14 +93,14 @@ def test_run_folder_contents(short_run):
     assert {"config.json", "progress.csv", "checkpoint.pt"} <= set(os.listdir(short_run))
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(short_run))
     config = json.loads((short_run / "config.json").read_text())
-    assert config["args"]["batch_size"] == 20 and config["model_config"]["horizon"] == 2 and config["workers"] == 2
+    assert config["args"]["batch_size"] == 10 and config["model_config"]["horizon"] == 2 and config["args"]["streams"] == 2
+    assert config["args"]["backend"] == "engine"
     ckpt = train.load_checkpoint(str(short_run))
     assert {"model", "optimizer", "config", "episodes", "rng", "progress"} <= set(ckpt)
     assert ckpt["episodes"] >= 4 and ckpt["config"]["method"] == "intnet"
     rows = read_rows(short_run)
     assert int(rows[-1]["episodes"]) == ckpt["episodes"]
-    assert all(int(r["env_steps"]) >= 20 * int(r["update"]) for r in rows)  # whole episodes, >= batch_size steps each
-    assert all(float(r["replay_logprob_err"]) < 1e-4 for r in rows)  # the learner replayed the rollout exactly
+    assert all(int(r["env_steps"]) >= 2 * 10 * int(r["update"]) for r in rows)  # whole episodes, >= batch_size per stream
     assert all(int(r["links_outside_range"]) == 0 for r in rows)  # no message crossed the 60 m range
     assert all(np.isfinite(float(r["obs_loss"])) for r in rows)  # IntNet's predictor is trained (Eq. 6)
     # what shows a collapsed policy: entropy, the critic's explained variance, the action shares
@@ -115,8 +115,8 @@ def test_resume_continues_exactly_and_same_seed_same_run(short_run, tmp_path):
     # Resume the 4-episode run to 8 episodes ...
     resumed = run_train("--resume", str(short_run), "--episodes", "8")
     assert resumed.returncode == 0, resumed.stderr
-    # ... and train 8 episodes from scratch with the same seed and worker count.
-    fresh = run_train(*TINY, "--episodes", "8", "--workers", "2", "--out", str(tmp_path))
+    # ... and train 8 episodes from scratch with the same seed and stream count.
+    fresh = run_train(*TINY, "--episodes", "8", "--out", str(tmp_path))
     assert fresh.returncode == 0, fresh.stderr
     fresh_dir = tmp_path / "intersection__intnet__0"
     assert read_rows(short_run) == read_rows(fresh_dir)  # same updates, same losses, same metrics
@@ -125,7 +125,7 @@ def test_resume_continues_exactly_and_same_seed_same_run(short_run, tmp_path):
 
 
 def test_rerun_refuses_to_overwrite(short_run):
-    result = run_train(*TINY, "--episodes", "4", "--workers", "2", "--out", str(short_run.parent))
+    result = run_train(*TINY, "--episodes", "4", "--out", str(short_run.parent))
     assert result.returncode == 2 and "--resume" in result.stderr
 
 
@@ -143,7 +143,7 @@ def test_resume_rejects_a_changed_setting(short_run):
 # Failure paths: NaN loss, Ctrl-C, a kill during a checkpoint write.
 # ---------------------------------------------------------------------------------------------
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path):
-    result = run_train(*TINY, "--method", "commnet", "--episodes", "50", "--workers", "1", "--checkpoint-every", "1",
+    result = run_train(*TINY, "--method", "commnet", "--episodes", "50", "--checkpoint-every", "1",
                        "--debug-nan-at-update", "3", "--out", str(tmp_path))
     assert result.returncode == train.EXIT_NONFINITE
     assert "loss is nan at update 3" in result.stderr and "last good checkpoint" in result.stderr
@@ -172,15 +172,15 @@ def logged_updates(csv_path) -> int:
 def test_ctrl_c_saves_a_resumable_checkpoint(tmp_path):
     """SIGINT once two updates are logged: exit code 130, a message naming --resume, and a checkpoint that
     records every logged update. Waits for the progress rows (not a fixed time), and never leaves the run
-    (or its worker processes) behind."""
+    behind."""
     run_dir = tmp_path / "intersection__nocomm__0"
     csv_path = run_dir / "progress.csv"
     stderr_path = tmp_path / "stderr.txt"
     with open(stderr_path, "w") as stderr_file:  # a file, not a pipe: the progress bar cannot fill it and block
         proc = subprocess.Popen([sys.executable, "train.py", *TINY, "--method", "nocomm", "--episodes", "100000",
-                                 "--workers", "1", "--checkpoint-every", "100000", "--out", str(tmp_path)],
+                                 "--checkpoint-every", "100000", "--out", str(tmp_path)],
                                 cwd=ROOT, stdout=subprocess.DEVNULL, stderr=stderr_file, text=True,
-                                start_new_session=True)  # its own process group, so the finally reaches the workers
+                                start_new_session=True)  # its own process group, so the finally reaches all of it
         try:
             started = wait_for(lambda: logged_updates(csv_path) >= 2, proc, timeout=300)
             assert started, f"no 2 progress rows (exit code {proc.poll()}): {stderr_path.read_text()[-2000:]}"
@@ -223,25 +223,35 @@ def test_training_and_evaluation_seeds_are_disjoint():
     assert len(set(env_seeds)) == len(env_seeds)
 
 
-@pytest.mark.parametrize("method", list(train.METHODS))
-def test_replayed_forward_pass_reproduces_the_rollout(method):
-    """The learner's batched forward pass with the recorded draws gives the rollout's actions'
-    log-probs (same graphs, same gates), and one update is finite and changes the weights."""
+def test_both_simulators_train_the_same_model(tmp_path):
+    """--backend engine (the default) and --backend highway-env (B env.py envs) play the same episodes:
+    the same seeds give bit-identical runs, logs and weights (engine.py's parity, seen from training)."""
+    for backend in ("engine", "highway-env"):
+        result = run_train(*TINY, "--scenario", "merge", "--episodes", "6", "--backend", backend,
+                           "--out", str(tmp_path), "--run-name", backend)
+        assert result.returncode == 0, result.stderr
+    assert read_rows(tmp_path / "engine") == read_rows(tmp_path / "highway-env")
+    assert same_params(params(tmp_path / "engine"), params(tmp_path / "highway-env"))
+
+
+def make_rollout(method, streams=3, quota=12, scenario="highway"):
     torch.manual_seed(0)
-    args = train.Args(scenario="highway", method=method)  # untrained: short highway episodes of varied length
-    cfg = train.model_config(args)
-    env = train.make_env("highway")
-    agent = env.possible_agents[0]
-    model = train.build_model(method, env.observation_space(agent).shape[0], env.action_space(agent).n, cfg)
-    model.eval()
-    episodes = [train.run_episode(env, model, *train.episode_seeds(0, k)) for k in range(12)]
-    batch = train.pack_episodes(episodes)
-    assert batch["starts"][:, 1:].any()  # some row holds two episodes: the state reset is exercised
+    args = train.Args(scenario=scenario, method=method, streams=streams)
+    envs = train.make_envs(args)
+    envs.reset()
+    model = train.build_model(method, envs.obs_dim, 5, train.model_config(args))
+    return args, model, envs, train.collect_rollout(envs, model, quota)
+
+
+@pytest.mark.parametrize("method", list(train.METHODS))
+def test_lockstep_rollout_gives_a_finite_update(method):
+    """One batched forward per step for all streams: gradients reach the weights through the rollout
+    itself (no second pass), and one update is finite and changes the weights."""
+    args, model, envs, rollout = make_rollout(method)
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    losses = train.compute_losses(model, batch, args)
-    assert losses["replay_logprob_err"].item() < 1e-5
+    losses = train.compute_losses(rollout, model.reward_type, args)
     assert ("obs_loss" in losses) == (method == "intnet")
-    assert torch.isfinite(losses["loss"])
+    assert torch.isfinite(losses["loss"]) and rollout["log_prob"].requires_grad
     optimizer = train.make_optimizer(model, args)
     optimizer.zero_grad()
     losses["loss"].backward()
@@ -249,18 +259,27 @@ def test_replayed_forward_pass_reproduces_the_rollout(method):
     assert any(not torch.equal(before[k], v) for k, v in model.state_dict().items())
 
 
-def test_packing_keeps_each_episode_whole_and_separated():
-    env = train.make_env("highway")
-    agent = env.possible_agents[0]
-    model = train.build_model("nocomm", env.observation_space(agent).shape[0], 5, train.model_config(train.Args()))
-    episodes = [train.run_episode(env, model, *train.episode_seeds(1, k)) for k in range(8)]
-    batch = train.pack_episodes(episodes)
-    lengths = [len(e["actions"]) for e in episodes]
-    B, C, _ = batch["active"].shape
-    assert C == max(lengths) + 1 and B < len(episodes)
-    assert batch["env_steps"] == sum(lengths) == int(batch["active"].any(-1).sum())
-    for (row, first), e, n in zip(batch["layout"], episodes, lengths):
-        assert batch["starts"][row, first] and not batch["starts"][row, first + 1: first + n].any()
-        assert torch.equal(batch["obs"][row, first: first + n + 1], torch.from_numpy(e["obs"]))  # incl. final obs
-        assert torch.equal(batch["active"][row, first: first + n], torch.from_numpy(e["active"]))
-        assert not batch["active"][row, first + n].any()  # the gap slot: returns cannot leak across episodes
+def test_streams_play_whole_episodes_until_their_quota():
+    """Each stream runs from an episode's first step to an episode's last, at least `quota` steps, then
+    waits masked; the returns stop at every episode's end; the next update starts fresh episodes."""
+    args, model, envs, rollout = make_rollout("nocomm", streams=4, quota=12)
+    running, ends, active = rollout["running"].numpy(), rollout["ends"].numpy(), rollout["active"].numpy()
+    for b in range(4):
+        played = int(running[b].sum())
+        assert running[b, :played].all() and not running[b, played:].any()  # a prefix: then it waits
+        assert played >= 12 and ends[b, played - 1]  # its quota, ending at an episode's end
+        assert not active[b, played:].any()
+    assert rollout["env_steps"] == int(running.sum())
+    assert len(rollout["episodes"]) == int(ends.sum())
+    returns = train.episode_returns(rollout, "team", "v2", args.gamma)
+    last = torch.from_numpy(ends)
+    tail = args.gamma * train.tail_value(rollout["tail_steps"], rollout["tail_reward"], args.gamma)
+    team = rollout["team_reward"] + tail
+    assert torch.allclose(returns[last][:, 0], team[last])  # R at an episode's last step: its own reward only
+    assert (envs.step_count == 0).all()  # every stream waits at the start of its next episode
+    # the recurrent state starts afresh at every episode start within a stream
+    b, t = [(b, t) for b, t in zip(*np.nonzero(ends[:, :-1])) if running[b, t + 1]][0]
+    with torch.no_grad():
+        out, _ = model(rollout["obs"][b:b + 1, t + 1], model.initial_state(1, envs.n_agents),
+                       rollout["comm_mask"][b:b + 1, t + 1], rollout["active"][b:b + 1, t + 1])
+    assert torch.allclose(out.value[0], rollout["value"][b, t + 1].detach(), atol=1e-6)
