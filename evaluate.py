@@ -96,6 +96,9 @@ class Args:
     env_version: str = "v2"
     """scenario definition whose runs fill the tables (env.py VERSIONS); runs of other versions are
     only listed in runs.csv"""
+    backend: str = "highway-env"
+    """simulator of the test episodes: highway-env (env.py, the reference; default) | engine (engine.py,
+    the same episodes compiled, faster; its evaluations are cached apart). Rendering uses env.py"""
     references: bool = True
     """add the reference rows (each constant action, uniform random, the privileged rule policy of
     policies.py) to Tables I and II, evaluated on the same test seeds (cached under --results);
@@ -153,6 +156,10 @@ def parse_args(argv=None) -> Args:
         parser.error(f"--method {args.method!r} is not a reference policy; valid: {', '.join(policies.policy_names())}")
     if args.env_version not in train.ENV_VERSIONS:
         parser.error(f"--env-version must be one of {', '.join(train.ENV_VERSIONS)}, got {args.env_version!r}")
+    if args.backend not in train.BACKENDS:
+        parser.error(f"--backend must be one of {', '.join(train.BACKENDS)}, got {args.backend!r}")
+    if args.backend != "highway-env" and args.render:
+        parser.error("--render draws env.py's frames: use it with --backend highway-env")
     if args.scenario not in train.SCENARIO_NAMES:
         parser.error(f"--scenario must be one of {', '.join(train.SCENARIO_NAMES)}, got {args.scenario!r}")
     if args.episodes <= 0:
@@ -232,6 +239,7 @@ def evaluate_run(run: dict, args: Args, channel: Optional[dict] = None) -> dict:
                                          channel["channel_burst_length"])
     mode = "greedy" if args.greedy else "sampled"
     suffix = "" if label == "none" else f"_ch-{label}"
+    suffix += "" if args.backend == "highway-env" else f"_{args.backend}"
     cache = os.path.join(run["dir"], f"eval_{mode}_{args.episodes}{suffix}.json")
     mtime = os.path.getmtime(run["checkpoint"])
     if not args.force and os.path.exists(cache):
@@ -240,6 +248,7 @@ def evaluate_run(run: dict, args: Args, channel: Optional[dict] = None) -> dict:
         if cached.get("checkpoint_mtime") == mtime and cached.get("format") == EVAL_FORMAT:
             return cached
     method, spec, cfg, state, trained = load_run(run)
+    spec = {**spec, "backend": args.backend}
     cfg = {**cfg, **channel}  # older checkpoints have no channel fields: IntNetConfig's defaults are "no channel"
     tasks = [(i, args.greedy) for i in range(args.episodes)]
     if args.workers == 1:
@@ -341,17 +350,18 @@ def play_reference_episode(env, policy, episode_index: int) -> dict:
     return episode
 
 
-_reference_envs: dict = {}  # per worker process: (scenario, n_cavs, version) -> env
+_reference_envs: dict = {}  # per worker process: (scenario, n_cavs, version, backend) -> env
 
 
 def reference_episode(task: tuple) -> dict:
-    """Worker task (scenario, n_cavs, version, policy name, episode index) -> recorded episode."""
+    """Worker task (scenario, n_cavs, version, policy name, episode index, backend) -> recorded episode."""
     import policies
 
-    scenario, n, version, name, i = task
-    if (scenario, n, version) not in _reference_envs:
-        _reference_envs[(scenario, n, version)] = train.make_env(scenario, n_cavs=n, version=version)
-    return play_reference_episode(_reference_envs[(scenario, n, version)], policies.make_policy(name, scenario), i)
+    scenario, n, version, name, i, backend = task
+    key = (scenario, n, version, backend)
+    if key not in _reference_envs:
+        _reference_envs[key] = train.make_env(scenario, n_cavs=n, version=version, backend=backend)
+    return play_reference_episode(_reference_envs[key], policies.make_policy(name, scenario), i)
 
 
 def source_fingerprint() -> str:
@@ -374,6 +384,7 @@ def evaluate_references(wanted: list[tuple[str, int, str]], args: Args) -> dict:
     out, todo = {}, []
     for scenario, n, name in wanted:
         stem = f"{args.env_version}_{scenario}-n{n}__{name.replace(':', '-')}_{args.episodes}"
+        stem += "" if args.backend == "highway-env" else f"_{args.backend}"
         cache = os.path.join(args.results, "reference", stem + ".json")
         if not args.force and os.path.exists(cache):
             with open(cache) as fh:
@@ -382,7 +393,7 @@ def evaluate_references(wanted: list[tuple[str, int, str]], args: Args) -> dict:
                 out.setdefault((scenario, n), {})[name] = cached
                 continue
         todo.append((scenario, n, name, cache))
-    tasks = [(sc, n, args.env_version, name, i) for sc, n, name, _ in todo for i in range(args.episodes)]
+    tasks = [(sc, n, args.env_version, name, i, args.backend) for sc, n, name, _ in todo for i in range(args.episodes)]
     if tasks:
         workers = min(args.workers or train.available_cores(), len(tasks))
         if workers == 1:

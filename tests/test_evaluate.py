@@ -93,6 +93,18 @@ def test_evaluation_is_cached_and_repeatable(runs_dir, evaluated, tmp_path):
     assert first["per_episode"] == second["per_episode"]
 
 
+def test_engine_backend_plays_the_same_test_episodes(runs_dir, evaluated, tmp_path):
+    """--backend engine evaluates on engine.py: the same test episodes, number for number, cached apart."""
+    result = run_script("evaluate.py", "--runs", str(runs_dir / "intersection__intnet__0"), "--results", str(tmp_path),
+                        "--episodes", "3", "--workers", "1", "--backend", "engine", "--no-references")
+    assert result.returncode == 0, result.stderr
+    on_env = json.loads((runs_dir / "intersection__intnet__0" / "eval_sampled_3.json").read_text())
+    on_engine = json.loads((runs_dir / "intersection__intnet__0" / "eval_sampled_3_engine.json").read_text())
+    assert on_env["per_episode"] == on_engine["per_episode"]
+    refused = run_script("evaluate.py", "--runs", str(runs_dir), "--backend", "engine", "--render")
+    assert refused.returncode == 2 and "--backend highway-env" in refused.stderr
+
+
 def test_greedy_mode_is_stated(runs_dir, tmp_path):
     result = run_script("evaluate.py", "--runs", str(runs_dir), "--only", "*ic3net*", "--results", str(tmp_path),
                         "--episodes", "2", "--workers", "1", "--greedy", "--no-references")
