@@ -1603,10 +1603,16 @@ class BatchedScenario:
         self.returns[b], self.team_return[b] = 0.0, 0.0
         comm_mask(self.Q, self.S, b, self.cav_slot, self.active, self.comm)
 
+    def has_mirror(self, b: int) -> bool:
+        """Is there a mirror of env b's current episode (mirror() was called since it started)?"""
+        return self._mirrors.get(b, (None, None, None))[1] == self.episode_seeds[b] >= 0
+
     def mirror(self, b: int):
         """An env.py env (CAVParallelEnv) holding env b's current state, for code that reads
         highway-env objects (rules.py's privileged policies, rendering): reset with the episode's
-        seed (the same vehicles, reset parity) and then overwritten with the engine's state."""
+        seed (the same vehicles, reset parity) and then overwritten with the engine's state. The
+        objects stay the same within an episode, so a caller may keep them (EngineParallelEnv
+        refreshes its mirror after every step)."""
         if self.episode_seeds[b] < 0:
             raise ValueError("mirror() needs an episode started by the engine's own reset")
         env, seed, vehicles = self._mirrors.get(b, (None, None, None))
@@ -1637,6 +1643,9 @@ class BatchedScenario:
         core.road.vehicles = [vehicle for v, vehicle in enumerate(vehicles) if self.I[b, v, PRESENT]]
         core.active, core.arrived = self.active[b].copy(), self.arrived[b].copy()
         core.step_count = int(self.step_count[b])
+        core.steps, core.time = int(self.step_count[b] * self.P[P_FRAMES]), float(self.step_count[b])
+        if self.P[P_REGULATED]:
+            core.road.steps = int(self.road_steps[b])
         env.agents = [a for k, a in enumerate(env.possible_agents) if self.active[b, k]]
         env.comm_mask = self.comm[b].copy()
         return env
@@ -1928,6 +1937,7 @@ class EngineParallelEnv:
                     raise ValueError(f"action {action!r} for {a} is out of range; valid: integers 0..4 {ACTIONS}")
                 joint[0, i] = int(action)
         engine = self.engine
+        mirrored = engine.has_mirror(0)
         res = engine.step(joint)
         acting = [a for i, a in enumerate(self.possible_agents) if res.acting[0, i]]
         index = {a: i for i, a in enumerate(self.possible_agents)}
@@ -1949,6 +1959,8 @@ class EngineParallelEnv:
             self.comm_mask = np.zeros_like(self.comm_mask)
         else:
             self.comm_mask = res.comm_mask[0].copy()
+            if mirrored:  # whoever holds the mirror's highway-env objects sees the new state
+                self.mirror()
         return observations, rewards, terminations, truncations, infos
 
     def close(self):

@@ -141,3 +141,23 @@ def test_bad_input_is_a_clear_error():
         engine.step(np.ones((2, 3)))
     with pytest.raises(ValueError, match="0..4"):
         engine.step(np.full((2, 3), 7))
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_rule_policies_run_on_the_engine(scenario):
+    """EngineParallelEnv (env.py's interface over the engine) with the privileged rule, which reads
+    highway-env objects through mirror(): the same actions and episode metrics as on env.py."""
+    on_env, on_engine = reference.make_env(scenario), E.EngineParallelEnv(scenario)
+    for seed in (7, 8):
+        played = []
+        for env in (on_env, on_engine):
+            policy = policies.make_policy("rule", scenario)
+            env.reset(seed=seed)
+            policy.reset(env, seed)
+            actions = []
+            while env.agents:
+                chosen = policy.act(env)
+                actions.append(chosen)
+                env.step(chosen)
+            played.append((actions, env.episode_metrics))
+        assert played[0] == played[1]
