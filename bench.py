@@ -208,8 +208,8 @@ def bench_train(episodes: int, repeats: int, scenario: str = "highway") -> None:
     subprocess for `episodes` episodes into a temporary folder, once with --backend highway-env
     (B env.py envs) and once with --backend engine, for IntNet and No-Comm, and reads each
     progress.csv with train.throughput (the first update, which includes start-up and numba's
-    compilation, is left out). The process uses every core it is given (torch threads:
-    --learner-threads 1, the engine one core).
+    compilation, is left out). The process uses every core (torch: one thread per core, the
+    default --learner-threads 0; the engine: one core).
     """
     import subprocess
     import tempfile

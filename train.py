@@ -129,8 +129,9 @@ class Args:
     """weight of the observation-prediction loss Eq. (6) when the model predicts (IntNet)"""
     max_grad_norm: float = 0.0
     """clip the gradient norm to this value (0 = no clipping, as in MAGIC)"""
-    learner_threads: int = 1
-    """torch threads of the training process (its many small ops run slower with more on 2 cores)"""
+    learner_threads: int = 0
+    """torch threads of the training process (0 = one per core: the lockstep batch of B*N agents runs
+    about 1.1x faster on 2 threads than on 1; the engine itself uses one core)"""
     checkpoint_every: int = 500
     """write runs/.../checkpoint.pt every this many episodes (and always at the end)"""
     run_name: Optional[str] = None
@@ -215,9 +216,11 @@ def parse_args(argv=None) -> tuple[Args, set]:
         action.default = argparse.SUPPRESS
     explicit = set(vars(parser.parse_args(argv)))
     problems = []
-    for name in ("episodes", "batch_size", "streams", "checkpoint_every", "learner_threads"):
+    for name in ("episodes", "batch_size", "streams", "checkpoint_every"):
         if getattr(args, name) <= 0:
             problems.append(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
+    if args.learner_threads < 0:
+        problems.append(f"--learner-threads must be >= 0 (0 = one per core), got {args.learner_threads}")
     if args.n_agents is not None and args.n_agents < 1:
         problems.append(f"--n-agents must be a positive integer, got {args.n_agents}")
     if not args.lr > 0:
@@ -852,7 +855,7 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
         return EXIT_BAD_ARGS
     os.makedirs(run_dir, exist_ok=True)
 
-    torch.set_num_threads(args.learner_threads)
+    torch.set_num_threads(args.learner_threads or available_cores())
     stop = _StopRequest()  # Ctrl-C and `kill` / a scheduler's stop: the same clean path
     previous_handlers = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     # Seeding (learner side): python, numpy, torch. Rollout seeds derive from (seed, episode index).
