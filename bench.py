@@ -81,6 +81,14 @@ def _steps_per_second(step_fn, reset_fn, n_steps: int):
     return n_steps, time.perf_counter() - start
 
 
+def _random_env_step(env):
+    """One env.py step with uniform random actions -> (rng -> episode over?), for _steps_per_second."""
+    def step(rng):
+        env.step({a: int(rng.integers(5)) for a in env.agents})
+        return not env.agents
+    return step
+
+
 def bench_env(n_steps: int, repeats: int) -> None:
     from env import SCENARIOS, make_env
 
@@ -88,11 +96,7 @@ def bench_env(n_steps: int, repeats: int) -> None:
     print(f"{'scenario':<14}{'this env':>10}{'stock':>10}{'ratio':>8}  stock configuration")
     for scenario in SCENARIOS:
         env = make_env(scenario)
-
-        def ours(rng, env=env):
-            env.step({a: int(rng.integers(5)) for a in env.agents})
-            return not env.agents
-
+        ours = _random_env_step(env)
         stock, n_observers = _stock_env(scenario)
 
         def theirs(rng, stock=stock, n=n_observers):
@@ -251,11 +255,7 @@ def bench_engine(n_steps: int, repeats: int, n_envs: int = 256) -> None:
     print(f"{'scenario':<14}{'env.py':>10}{'engine':>12}{'ratio':>9}")
     for scenario in SCENARIOS:
         env = make_env(scenario)
-
-        def reference(rng, env=env):
-            env.step({a: int(rng.integers(5)) for a in env.agents})
-            return not env.agents
-
+        reference = _random_env_step(env)
         batched = engine.BatchedScenario(scenario, n_envs, seed=0)
         batched.reset()
         batched.step(np.ones((n_envs, batched.n_agents), dtype=np.int64))  # compile outside the timing

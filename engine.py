@@ -1324,7 +1324,64 @@ class StepResult:
     episodes: list = field(default_factory=list)
 
 
-class BatchedScenario:
+class _EnvBatch:
+    """What both batch classes share: the n_envs check, episode numbering and seeds (episode k
+    of the batch, counted in the order episodes start, uses episode_seed(k)), reset/restart,
+    and the step's input checks. Subclasses define _start_episode(b, seed) and step()."""
+
+    def _init_batch(self, n_envs, seed, episode_seed) -> None:
+        if not isinstance(n_envs, (int, np.integer)) or isinstance(n_envs, bool) or n_envs < 1:
+            raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
+        self.n_envs = int(n_envs)
+        self.episode_seed = episode_seed or (
+            lambda k: int(np.random.SeedSequence([0 if seed is None else seed, k]).generate_state(1)[0]))
+        self._episodes_started = 0
+        self.episode_index = np.full(self.n_envs, -1, dtype=np.int64)  # number k of each env's episode
+
+    def reset(self, seeds=None) -> np.ndarray:
+        """Start an episode in every env (seeds: B ints, else the next episode seeds) -> obs (B,N,O)."""
+        if seeds is not None and len(seeds) != self.n_envs:
+            raise ValueError(f"reset(seeds=...) needs {self.n_envs} seeds, got {len(seeds)}")
+        for b in range(self.n_envs):
+            if seeds is None:
+                self._next_episode(b)
+            else:
+                self._start_episode(b, int(seeds[b]))
+        return self.obs.copy()
+
+    def _next_episode(self, b: int) -> None:
+        """Start the next episode (number k, seed episode_seed(k)) in env b."""
+        k = self._episodes_started
+        self._episodes_started += 1
+        self.episode_index[b] = k
+        self._start_episode(b, self.episode_seed(k))
+
+    def restart(self, episode_indices, episodes_started: int) -> np.ndarray:
+        """Start episode number episode_indices[b] in env b and continue counting from
+        episodes_started (train.py --resume: the run goes on exactly where its checkpoint was)."""
+        for b, k in enumerate(episode_indices):
+            self.episode_index[b] = int(k)
+            self._start_episode(b, self.episode_seed(int(k)))
+        self._episodes_started = int(episodes_started)
+        return self.obs.copy()
+
+    def _check_step(self, actions, running):
+        """step()'s inputs -> ((B, N) int64 actions, inactive CAVs IDLE; (B,) bool running)."""
+        actions = np.asarray(actions)
+        B, N = self.n_envs, self.n_agents
+        running = np.ones(B, dtype=np.bool_) if running is None else np.asarray(running, dtype=np.bool_)
+        if running.shape != (B,):
+            raise ValueError(f"running must have shape (n_envs,) = {(B,)}, got {running.shape}")
+        if actions.shape != (B, N):
+            raise ValueError(f"actions must have shape (n_envs, n_agents) = {(B, N)}, got {actions.shape}")
+        if not np.issubdtype(actions.dtype, np.integer):
+            raise ValueError(f"actions must be integers 0..4 {ACTIONS}, got dtype {actions.dtype}")
+        if (actions[self.active] < 0).any() or (actions[self.active] > 4).any():
+            raise ValueError(f"actions of active CAVs must be in 0..4 {ACTIONS}")
+        return np.where(self.active, actions, IDLE).astype(np.int64), running
+
+
+class BatchedScenario(_EnvBatch):
     """B copies of one env.py scenario (same overrides as make_env), stepped together.
 
     Actions are (B, N) integers 0..4; rows of CAVs that are not active are ignored (env.py
@@ -1334,15 +1391,14 @@ class BatchedScenario:
     """
 
     def __init__(self, scenario: str, n_envs: int, seed: int | None = 0, episode_seed=None, **overrides):
-        if not isinstance(n_envs, (int, np.integer)) or isinstance(n_envs, bool) or n_envs < 1:
-            raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
+        self._init_batch(n_envs, seed, episode_seed)
         if "render_mode" in overrides or "seed" in overrides:
             raise ValueError("the engine does not render and takes its seed as `seed`; use env.make_env for rendering")
         template = reference.make_env(scenario, **overrides)  # validates scenario and overrides
         template.reset(seed=0)
         self.template = template
         core = template.core
-        self.scenario, self.n_envs = scenario, int(n_envs)
+        self.scenario = scenario
         self.config = dict(core.config)
         self.n_agents = self.config["n_cavs"]
         self.n_hdvs = self.config["n_hdvs"]
@@ -1351,8 +1407,6 @@ class BatchedScenario:
         self.objects = [o for o in core.road.objects]
         self.n_slots = self.n_agents + self.n_hdvs + len(self.objects)
         self.seed = seed
-        self.episode_seed = episode_seed or (lambda k: int(np.random.SeedSequence([0 if seed is None else seed, k]).generate_state(1)[0]))
-        self._episodes_started = 0
         self._build_parameters(core)
         self._build_reset_tables()
         B, N, V = self.n_envs, self.n_agents, self.n_slots
@@ -1374,7 +1428,6 @@ class BatchedScenario:
         self.obs = np.zeros((B, N, self.obs_dim), dtype=np.float32)
         self.comm = np.zeros((B, N, N), dtype=np.bool_)
         self.episode_seeds = np.full(B, -1, dtype=np.int64)  # seed of each env's current episode (-1: loaded)
-        self.episode_index = np.full(B, -1, dtype=np.int64)  # its number k (seed = episode_seed(k))
         self.overrides = overrides
         self._mirrors: dict = {}
 
@@ -1439,6 +1492,8 @@ class BatchedScenario:
         if self.scenario in ("highway", "highway-far"):
             self.highway_lanes = np.array([ids[("0", "1", i)] for i in range(cfg["lanes_count"])])
         if self.scenario == "intersection":
+            cls = reference.IntersectionScenario  # _v2_starts reads these and np_random off `self`
+            self._starts_shim = type("V2Starts", (), {k: getattr(cls, k) for k in ("V2_START", "V2_SPACING", "V2_SAME_ROAD_GAP")})()
             self.entries = np.array([ids[(f"o{e}", f"ir{e}", 0)] for e in range(4)])
             self.exit_roads = np.array([self.roads[(f"il{e}", f"o{e}")] for e in range(4)])
             exit_lanes = [ids[(f"il{e}", f"o{e}", 0)] for e in range(4)]
@@ -1498,10 +1553,8 @@ class BatchedScenario:
         elif code == 1:
             starts = np.zeros(self.n_agents)
             if self.config["version"] != "v1":  # env.py's own _v2_starts, on this generator
-                cls = reference.IntersectionScenario
-                shim = type("Shim", (), {k: getattr(cls, k) for k in ("V2_START", "V2_SPACING", "V2_SAME_ROAD_GAP")})()
-                shim.np_random = rng
-                starts = cls._v2_starts(shim, self.n_agents)
+                self._starts_shim.np_random = rng
+                starts = reference.IntersectionScenario._v2_starts(self._starts_shim, self.n_agents)
             placed = place_intersection(*args, starts, self.entries, self.routes, self.cav_slot, self.entry, self.exit)
             self._intersection_targets(b)
         else:
@@ -1512,33 +1565,6 @@ class BatchedScenario:
         begin_episode(self.LP, self.LI, self.Q, self.RAMP, self.S, self.I, b, self.cav_slot, self.active,
                       self.arrived, self.dest_x, self.exit_road, self.target_x, self.target_y,
                       self.start_remaining, self.turn, self.obs, self.comm)
-
-    def reset(self, seeds=None) -> np.ndarray:
-        """Start an episode in every env (seeds: B ints, else the next episode seeds) -> obs (B,N,O)."""
-        if seeds is not None and len(seeds) != self.n_envs:
-            raise ValueError(f"reset(seeds=...) needs {self.n_envs} seeds, got {len(seeds)}")
-        for b in range(self.n_envs):
-            if seeds is None:
-                self._next_episode(b)
-            else:
-                self._start_episode(b, int(seeds[b]))
-        return self.obs.copy()
-
-    def _next_episode(self, b: int) -> None:
-        """Start the next episode (number k, seed episode_seed(k)) in env b."""
-        k = self._episodes_started
-        self._episodes_started += 1
-        self.episode_index[b] = k
-        self._start_episode(b, self.episode_seed(k))
-
-    def restart(self, episode_indices, episodes_started: int) -> np.ndarray:
-        """Start episode number episode_indices[b] in env b and continue counting from
-        episodes_started (train.py --resume: the run goes on exactly where its checkpoint was)."""
-        for b, k in enumerate(episode_indices):
-            self.episode_index[b] = int(k)
-            self._start_episode(b, self.episode_seed(int(k)))
-        self._episodes_started = int(episodes_started)
-        return self.obs.copy()
 
     def _write_route(self, b: int, v: int, route) -> None:
         if route is None:
@@ -1556,7 +1582,7 @@ class BatchedScenario:
         vehicle in road order with its dynamics, controller targets, route, IDM constants, lane-change
         timer and yielding state; the CAVs' destinations and the episode counters."""
         core = getattr(env, "core", env)
-        if core.scenario != self.scenario and not (self.scenario == "highway-far" and core.scenario == "highway-far"):
+        if core.scenario != self.scenario:
             raise ValueError(f"load_state: a {core.scenario} env into a {self.scenario} engine")
         self._clear(b)
         on_road = list(core.road.vehicles)
@@ -1655,18 +1681,8 @@ class BatchedScenario:
         """Step the B envs with (B, N) actions; finished envs reset automatically (see StepResult).
         running (B,) bool, optional: only these envs step (the others keep their state and
         report nothing: acting all False, done False)."""
-        actions = np.asarray(actions)
+        actions, running = self._check_step(actions, running)
         B, N = self.n_envs, self.n_agents
-        running = np.ones(B, dtype=np.bool_) if running is None else np.asarray(running, dtype=np.bool_)
-        if running.shape != (B,):
-            raise ValueError(f"running must have shape (n_envs,) = {(B,)}, got {running.shape}")
-        if actions.shape != (B, N):
-            raise ValueError(f"actions must have shape (n_envs, n_agents) = {(B, N)}, got {actions.shape}")
-        if not np.issubdtype(actions.dtype, np.integer):
-            raise ValueError(f"actions must be integers 0..4 {ACTIONS}, got dtype {actions.dtype}")
-        if (actions[self.active] < 0).any() or (actions[self.active] > 4).any():
-            raise ValueError(f"actions of active CAVs must be in 0..4 {ACTIONS}")
-        actions = np.where(self.active, actions, IDLE).astype(np.int64)
         simulate(self.LP, self.LI, self.RI, self.NODE_OUT, self.P, self.S, self.I, self.road_steps, actions,
                  self.cav_slot, running)
         rewards = np.zeros((B, N))
@@ -1784,31 +1800,24 @@ def compare_episode(scenario: str, seed: int, policy, engine: "BatchedScenario |
 # --------------------------------------------------------------------------------------------
 # The same batched interface over B env.py envs (train.py --backend highway-env, evaluate.py).
 # --------------------------------------------------------------------------------------------
-class EnvPyBatch:
+class EnvPyBatch(_EnvBatch):
     """B env.py (highway-env) envs behind BatchedScenario's interface: reset() -> (B,N,O) obs,
     step((B,N) actions) -> StepResult, automatic resets with `episode_seed(k)`. It steps the
     envs one after another in this process: the reference simulator, for checks, for rendering
     and for evaluation on highway-env itself."""
 
     def __init__(self, scenario: str, n_envs: int, seed: int | None = 0, episode_seed=None, **overrides):
-        if not isinstance(n_envs, (int, np.integer)) or isinstance(n_envs, bool) or n_envs < 1:
-            raise ValueError(f"n_envs must be an integer >= 1, got {n_envs!r}")
-        self.envs = [reference.make_env(scenario, **overrides) for _ in range(n_envs)]
-        self.scenario, self.n_envs = scenario, int(n_envs)
+        self._init_batch(n_envs, seed, episode_seed)
+        self.envs = [reference.make_env(scenario, **overrides) for _ in range(self.n_envs)]
+        self.scenario = scenario
         self.agents = list(self.envs[0].possible_agents)
         self.n_agents = len(self.agents)
         self.obs_dim = len(reference.observation_layout(scenario))
         self.config = dict(self.envs[0].core.config)
-        self.episode_seed = episode_seed or (lambda k: int(np.random.SeedSequence([0 if seed is None else seed, k]).generate_state(1)[0]))
-        self._episodes_started = 0
         B, N = self.n_envs, self.n_agents
-        self.episode_index = np.full(B, -1, dtype=np.int64)
         self.obs = np.zeros((B, N, self.obs_dim), dtype=np.float32)
         self.active = np.zeros((B, N), dtype=np.bool_)
         self.comm = np.zeros((B, N, N), dtype=np.bool_)
-
-    _next_episode = BatchedScenario._next_episode
-    restart = BatchedScenario.restart
 
     def _start_episode(self, b: int, seed: int) -> None:
         obs, _ = self.envs[b].reset(seed=seed)
@@ -1816,26 +1825,9 @@ class EnvPyBatch:
         self.active[b] = True
         self.comm[b] = self.envs[b].comm_mask
 
-    def reset(self, seeds=None) -> np.ndarray:
-        if seeds is not None and len(seeds) != self.n_envs:
-            raise ValueError(f"reset(seeds=...) needs {self.n_envs} seeds, got {len(seeds)}")
-        for b in range(self.n_envs):
-            if seeds is None:
-                self._next_episode(b)
-            else:
-                self._start_episode(b, int(seeds[b]))
-        return self.obs.copy()
-
     def step(self, actions, running=None) -> StepResult:
-        actions = np.asarray(actions)
+        actions, running = self._check_step(actions, running)
         B, N = self.n_envs, self.n_agents
-        running = np.ones(B, dtype=np.bool_) if running is None else np.asarray(running, dtype=np.bool_)
-        if running.shape != (B,):
-            raise ValueError(f"running must have shape (n_envs,) = {(B,)}, got {running.shape}")
-        if actions.shape != (B, N):
-            raise ValueError(f"actions must have shape (n_envs, n_agents) = {(B, N)}, got {actions.shape}")
-        if not np.issubdtype(actions.dtype, np.integer):
-            raise ValueError(f"actions must be integers 0..4 {ACTIONS}, got dtype {actions.dtype}")
         final_obs = np.zeros_like(self.obs)
         rewards, team = np.zeros((B, N)), np.zeros(B)
         acting, crashed, arrived = (np.zeros((B, N), dtype=np.bool_) for _ in range(3))

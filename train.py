@@ -473,10 +473,6 @@ def eval_episode(task: tuple) -> dict:
     return episode
 
 
-def numpy_state_dict(model) -> dict:
-    return {k: v.detach().cpu().numpy().copy() for k, v in model.state_dict().items()}
-
-
 # ----------------------------------------------------------------------------------------------
 # Rollout: B streams in lockstep, one batched forward per step, gradients kept.
 # ----------------------------------------------------------------------------------------------
@@ -484,9 +480,9 @@ def make_envs(args: Args, n_envs: Optional[int] = None):
     """The run's B envs (engine.make_batch): episode k of the run gets env seed episode_seeds(seed, k)."""
     import engine
 
-    return engine.make_batch(args.backend, args.scenario, n_envs or args.streams, seed=args.seed,
-                             episode_seed=lambda k: episode_seeds(args.seed, k)[0],
-                             n_cavs=args.n_agents, version=args.env_version)
+    spec = env_kwargs(args)
+    return engine.make_batch(args.backend, spec.pop("scenario"), n_envs or args.streams, seed=args.seed,
+                             episode_seed=lambda k: episode_seeds(args.seed, k)[0], **spec)
 
 
 def restart_rows(state: dict, initial: dict, rows: Tensor) -> dict:
