@@ -624,15 +624,27 @@ def discounted_returns(rewards: Tensor, mask: Tensor, gamma: float, ends: Option
     return returns
 
 
-def actor_critic_loss(log_prob: Tensor, value: Tensor, returns: Tensor, mask: Tensor, value_coeff: float) -> Tensor:
+def actor_critic_loss(log_prob: Tensor, value: Tensor, returns: Tensor, mask: Tensor, value_coeff: float,
+                      normalize_advantage: bool = False) -> Tensor:
     """Eq. (7): L_AC = -sum A log pi(a|o, m) + lambda * sum (R - V)^2, with A = R - V (V detached).
 
     All inputs (B, T, N) (any matching shape whose last axis is agents); sums over active agent-steps,
     divided by the number of env steps (a (b, t) with any active agent), as MAGIC/IC3Net normalise
     their gradients. -> scalar.
+
+    normalize_advantage (not in the paper, nor in IC3Net/MAGIC; train.py --advantage-norm): A is
+    standardised over the batch's active agent-steps, (A - mean) / (std + 1e-8), as PPO/A2C
+    implementations do. Without it, while the critic lags behind returns that are all positive
+    (every reward here is in [0, 1]), A > 0 for almost every action taken, and each update makes
+    the actions already most frequent more frequent still: the policy collapses onto one action.
     """
     mask = mask.to(value.dtype)
     advantage = (returns - value).detach()
+    if normalize_advantage:
+        keep = mask.bool()
+        mean = advantage[keep].mean() if keep.any() else advantage.new_zeros(())
+        std = advantage[keep].std() if keep.sum() > 1 else advantage.new_ones(())
+        advantage = (advantage - mean) / (std + 1e-8)
     policy_loss = -(advantage * log_prob * mask).sum()
     value_loss = ((value - returns).pow(2) * mask).sum()
     env_steps = (mask.sum(-1) > 0).sum().clamp(min=1)

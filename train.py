@@ -112,19 +112,25 @@ class Args:
     for non-default settings)"""
     resume: Optional[str] = None
     """run folder (or its checkpoint.pt) to continue exactly; --episodes may raise the budget"""
-    batch_size: int = 200
-    """env steps per stream per update (Table V's batch_size, per IC3Net/MAGIC process): each stream plays
-    whole episodes until it has at least this many"""
-    lr: float = 1e-4
-    """learning rate (Table V: 0.0001)"""
+    batch_size: int = 25
+    """env steps per stream per update: each stream plays whole episodes until it has at least this many
+    (16 streams x 25 = 400 per update; Table V's 200, per IC3Net/MAGIC process, with --table-v)"""
+    lr: float = 1e-3
+    """learning rate (Table V: 0.0001, with --table-v)"""
     optimizer: str = "rmsprop"
     """rmsprop (MAGIC's: alpha 0.97, eps 1e-6) | adam"""
     gamma: float = 0.9
     """discount factor of the Monte-Carlo returns (Table V)"""
     value_coeff: float = 0.01
     """lambda of Eq. (7), weight of the value loss (Table V)"""
-    entropy_coeff: float = 0.0
-    """entropy bonus weight (0 = off, as in IC3Net/MAGIC; the paper names none)"""
+    advantage_norm: bool = True
+    """standardise the advantages R - V over each update's active agent-steps (not in the paper nor in
+    IC3Net/MAGIC; --no-advantage-norm or --table-v = Eq. (7) as written)"""
+    entropy_coeff: float = 0.05
+    """entropy bonus weight (the paper names none; IC3Net/MAGIC default to 0, as --table-v)"""
+    table_v: bool = False
+    """train with the paper's Table V settings instead of this project's defaults (README "What a learner
+    needs"): --lr 1e-4 --batch-size 200 --no-advantage-norm --entropy-coeff 0; flags given explicitly still win"""
     obs_loss_coeff: float = 1.0
     """weight of the observation-prediction loss Eq. (6) when the model predicts (IntNet)"""
     max_grad_norm: float = 0.0
@@ -215,6 +221,8 @@ def parse_args(argv=None) -> tuple[Args, set]:
     for action in parser._actions:
         action.default = argparse.SUPPRESS
     explicit = set(vars(parser.parse_args(argv)))
+    if args.table_v:  # the paper's settings for every field not given explicitly
+        args = dataclasses.replace(args, **{k: v for k, v in TABLE_V_SETTINGS.items() if k not in explicit})
     problems = []
     for name in ("episodes", "batch_size", "streams", "checkpoint_every"):
         if getattr(args, name) <= 0:
@@ -292,6 +300,11 @@ def make_env(scenario: str, n_cavs=None, render_mode=None, version="v2", backend
     return env_module.make_env(scenario, n_cavs=n_cavs, render_mode=render_mode, version=version)
 
 
+TABLE_V_SETTINGS = dict(lr=1e-4, batch_size=200, advantage_norm=False, entropy_coeff=0.0)
+"""What --table-v restores: Table V's learning rate and batch size (per stream, as IC3Net/MAGIC's
+per-process batch_size), Eq. (7)'s raw advantage and no entropy bonus (IC3Net/MAGIC's defaults).
+This project's defaults differ in exactly these four fields (issue 10, README "What a learner needs")."""
+
 LEGACY_FIELDS = ("workers",)
 """Args fields of runs trained before the lockstep trainer (issue 9): rollout worker processes."""
 
@@ -302,6 +315,8 @@ def saved_args(config: dict) -> Args:
     of the multi-process trainer (a `workers` field) were collected on env.py (highway-env) with
     batch_size steps in total per update."""
     config = dict(config)
+    # Fields added after a run was saved take the value that run was trained with, not today's default.
+    config.setdefault("advantage_norm", False)  # runs before issue 10: Eq. (7)'s raw advantage
     if "workers" in config:
         config.setdefault("backend", "highway-env")
         config.setdefault("streams", max(int(config["workers"] or 1), 1))
@@ -635,7 +650,8 @@ def compute_losses(rollout: dict, reward_type: str, args: Args) -> dict:
 
     mask = rollout["active"].float()
     returns = episode_returns(rollout, reward_type, args.env_version, args.gamma)
-    ac_loss = intnet.actor_critic_loss(rollout["log_prob"], rollout["value"], returns, mask, args.value_coeff)
+    ac_loss = intnet.actor_critic_loss(rollout["log_prob"], rollout["value"], returns, mask, args.value_coeff,
+                                     normalize_advantage=args.advantage_norm)
     losses = {"ac_loss": ac_loss, "entropy": (rollout["entropy"] * mask).sum() / mask.sum().clamp(min=1),
               "explained_variance": explained_variance(rollout["value"], returns, mask)}
     loss = ac_loss - args.entropy_coeff * losses["entropy"]

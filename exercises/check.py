@@ -681,16 +681,16 @@ class Experiment:
 
 EXPERIMENTS = {
     8: Experiment(
-        commands=["python train.py --scenario merge --method intnet --horizon 1 --episodes 300 --streams 1 --seed S",
-                  "python train.py --scenario merge --method intnet --horizon 2 --episodes 300 --streams 1 --seed S"],
+        commands=["python train.py --scenario merge --method intnet --horizon 1 --episodes 300 --streams 1 --table-v --seed S",
+                  "python train.py --scenario merge --method intnet --horizon 2 --episodes 300 --streams 1 --table-v --seed S"],
         # measured (seeds 0, 1; exercises/README.md): first arrival 10.7-16.7, last-5 arrival 7.4-21.6,
         # collision 76.8-82.9, last entropy 1.506-1.570, density 0.506-0.523; the bands add a margin
         ranges={"first_arrival": (0.0, 30.0), "last5_arrival": (3.0, 30.0), "last5_collision": (65.0, 95.0),
                 "last_entropy": (1.45, 1.61), "graph_density": (0.45, 0.60), "links_outside_range": (0.0, 0.0)},
         note="H = 1 and H = 2 share the bands: at 300 episodes they cannot be told apart"),
     9: Experiment(
-        commands=["python train.py --scenario intersection --method intnet --episodes 300 --streams 1 --seed S",
-                  "python train.py --scenario intersection --method intnet --no-scheduler --episodes 300 --streams 1 --seed S"],
+        commands=["python train.py --scenario intersection --method intnet --episodes 300 --streams 1 --table-v --seed S",
+                  "python train.py --scenario intersection --method intnet --no-scheduler --episodes 300 --streams 1 --table-v --seed S"],
         ranges={"links_outside_range": (0.0, 0.0)},
         note="graph density: 1.0 exactly without the scheduler, about 0.5 with it"),
 }

@@ -506,6 +506,27 @@ def test_actor_critic_loss_hand_example():
     assert torch.allclose(log_prob.grad, torch.tensor([[[-0.5, -0.5], [0.5, 0.0]]]))
 
 
+def test_actor_critic_loss_normalised_advantage_hand_example():
+    """--advantage-norm: A standardised over the active agent-steps only (the masked one stays out)."""
+    log_prob = torch.tensor([[[-1.0, -2.0], [-0.5, -3.0]]], requires_grad=True)
+    value = torch.tensor([[[1.0, 0.0], [2.0, 1.0]]])
+    returns = torch.tensor([[[2.0, 1.0], [1.0, 1.0]]])
+    mask = torch.tensor([[[1.0, 1.0], [1.0, 0.0]]])
+    loss = actor_critic_loss(log_prob, value, returns, mask, value_coeff=0.0, normalize_advantage=True)
+    # active A = [1, 1, -1] (the masked step excluded), standardised with the sample std
+    a = torch.tensor([1.0, 1.0, -1.0])
+    a = (a - a.mean()) / (a.std() + 1e-8)
+    expected = -(a[0] * -1.0 + a[1] * -2.0 + a[2] * -0.5) / 2
+    assert torch.isclose(loss, expected)
+    loss.backward()
+    assert torch.allclose(log_prob.grad[0, :, :].flatten()[:3], -a / 2)
+    assert log_prob.grad[0, 1, 1] == 0.0                           # the masked agent-step gets nothing
+    # the masked entry's value (its A would be 0) does not enter the statistics
+    value2 = value.clone()
+    value2[0, 1, 1] = -100.0
+    assert torch.isclose(actor_critic_loss(log_prob, value2, returns, mask, 0.0, normalize_advantage=True), expected)
+
+
 def test_obs_prediction_loss_is_a_masked_mse():
     predicted = torch.zeros(2, 3)
     target = torch.tensor([[1.0, 1.0, 1.0], [2.0, 2.0, 2.0]])

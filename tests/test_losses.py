@@ -89,7 +89,7 @@ def test_compute_losses_equals_the_hand_calculation(method, reward_type):
     over the 6 agent-steps that have a real next observation (next_alive: 4 in A, 2 in B); no entropy term
     by default. The two episodes share one stream: a return that ran on from A into B would be wrong."""
     torch.manual_seed(0)
-    args = train.Args(method=method, gamma=GAMMA)
+    args = train.Args(method=method, gamma=GAMMA, **train.TABLE_V_SETTINGS)  # Eq. (7) as written
     cfg = train.model_config(args)
     model = train.build_model(method, O, A, cfg)
     assert model.reward_type == reward_type

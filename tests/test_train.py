@@ -71,7 +71,8 @@ def test_help_documents_every_flag():
     result = run_train("--help")
     assert result.returncode == 0
     for flag in ("--scenario", "--method", "--seed", "--episodes", "--streams", "--backend", "--horizon", "--no-scheduler",
-                 "--n-agents", "--out", "--resume", "--batch-size", "--lr", "--debug-nan-at-update"):
+                 "--n-agents", "--out", "--resume", "--batch-size", "--lr", "--debug-nan-at-update", "--table-v",
+                 "--no-advantage-norm", "--entropy-coeff"):
         assert flag in result.stdout
     assert "10**9" in result.stdout  # the training / evaluation seed split is stated
 
@@ -283,3 +284,26 @@ def test_streams_play_whole_episodes_until_their_quota():
         out, _ = model(rollout["obs"][b:b + 1, t + 1], model.initial_state(1, envs.n_agents),
                        rollout["comm_mask"][b:b + 1, t + 1], rollout["active"][b:b + 1, t + 1])
     assert torch.allclose(out.value[0], rollout["value"][b, t + 1].detach(), atol=1e-6)
+
+
+# ---------------------------------------------------------------------------------------------
+# Issue 10: this project's learner defaults, the paper's Table V one flag away.
+# ---------------------------------------------------------------------------------------------
+def test_table_v_flag_restores_the_papers_settings_and_explicit_flags_win():
+    args, _ = train.parse_args([])
+    assert (args.lr, args.batch_size, args.advantage_norm, args.entropy_coeff) == (1e-3, 25, True, 0.05)
+    paper, _ = train.parse_args(["--table-v"])
+    assert {k: getattr(paper, k) for k in train.TABLE_V_SETTINGS} == train.TABLE_V_SETTINGS
+    assert (paper.lr, paper.batch_size, paper.advantage_norm, paper.entropy_coeff) == (1e-4, 200, False, 0.0)
+    assert paper.gamma == args.gamma and paper.value_coeff == args.value_coeff == 0.01  # Table V in both
+    mixed, _ = train.parse_args(["--table-v", "--lr", "3e-4", "--entropy-coeff", "0.01"])
+    assert (mixed.lr, mixed.batch_size, mixed.advantage_norm, mixed.entropy_coeff) == (3e-4, 200, False, 0.01)
+    off, _ = train.parse_args(["--no-advantage-norm"])
+    assert off.advantage_norm is False and off.lr == 1e-3
+
+
+def test_runs_saved_before_advantage_norm_load_with_the_raw_advantage():
+    """A config without the field was trained on Eq. (7)'s raw advantage: it must not take today's default."""
+    old = {k: v for k, v in train.Args().__dict__.items() if k not in ("advantage_norm", "table_v")}
+    assert train.saved_args(old).advantage_norm is False
+    assert train.saved_args({**old, "advantage_norm": True}).advantage_norm is True
