@@ -533,6 +533,52 @@ def reference_table(references: dict, args: Args) -> str:
                         "discounted: R^0 as train.credited_returns computes it"])
 
 
+def table1_runs(runs: list[dict], references: dict, args: Args, common: str) -> str:
+    """table1_runs.{md,csv}: every learned run of Table I with its collision rate, discounted team
+    return, the policy's entropy, the critic's explained variance and the share of each action, and
+    per scenario the best constant action and the rule on the same test seeds. A learned policy whose
+    action shares sit on one action and whose arrival a constant matches has learned nothing."""
+    def shares(r):
+        return " / ".join("-" if r.get(f) is None else f"{r[f]:.2f}" for f in train.ACTION_SHARE_FIELDS)
+
+    def number(value, digits):
+        return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
+
+    rows, csv_rows = [], []
+    fields = ("arrival_rate", "collision_rate", "discounted_team_return", "entropy", "explained_variance",
+              *train.ACTION_SHARE_FIELDS)
+    for sc in SCENARIO_LABEL:
+        refs = references.get((sc, default_n(sc)), {})
+        floor = best_constant(refs)
+        learned = sorted(select(runs, scenario=sc), key=lambda r: (METHOD_ORDER.index(r["method"]), r["seed"]))
+        for r in learned:
+            beats = beats_floor([r], floor[1] if floor else None)
+            rows.append([SCENARIO_LABEL[sc], METHOD_LABEL[r["method"]], str(r["seed"]), f"{r['trained_episodes']:,}",
+                         f"{r['arrival_rate']:.0f}" + (" †" if beats is False else ""), f"{r['collision_rate']:.0f}",
+                         number(r.get("discounted_team_return"), 2), number(r.get("entropy"), 2),
+                         number(r.get("explained_variance"), 2), shares(r)])
+            csv_rows.append({"scenario": sc, "policy": r["method"], "seed": r["seed"], "trained_episodes": r["trained_episodes"],
+                             **{k: r.get(k) for k in fields}, "beats_best_constant": beats})
+        for name in [floor[0]] if floor else []:
+            for ref_name in (name, "rule"):
+                ref = refs.get(ref_name)
+                if ref is None:
+                    continue
+                rows.append([SCENARIO_LABEL[sc], REFERENCE_LABEL[ref_name], "-", "-", f"{ref['arrival_rate']:.0f}",
+                             f"{ref['collision_rate']:.0f}", number(ref.get("discounted_team_return"), 2), "-", "-", shares(ref)])
+                csv_rows.append({"scenario": sc, "policy": ref_name, "seed": None, "trained_episodes": None,
+                                 **{k: ref.get(k) for k in fields}, "beats_best_constant": None})
+    return write_table(os.path.join(args.results, "table1_runs"),
+                       f"Table I, run by run: collisions, return, entropy, critic and actions, scenarios {args.env_version}",
+                       ["Scenario", "Policy", "Seed", "Episodes", "Arrival %", "Collision %",
+                        f"Discounted team return (gamma {args.gamma})", "Entropy", "Explained variance",
+                        "Action shares L / I / R / F / S"], rows, csv_rows,
+                       [common, "each scenario's learned runs, then its best constant action (by arrival) and the "
+                        "privileged rule on the same test seeds", "entropy: mean entropy of the policy on the test "
+                        "episodes (ln 5 = 1.61 is uniform); explained variance: 1 - Var(R - V) / Var(R) of the critic on "
+                        "the test episodes' credited returns", "† as in Table I"])
+
+
 def make_tables(results: list[dict], args: Args, references: Optional[dict] = None) -> str:
     references = references or {}
     all_results = results
@@ -575,6 +621,9 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
                             REFERENCE_NOTE, "best constant action per scenario: " + (floors or "not evaluated"),
                             "† = does not beat the best constant action beyond its 95% interval (Wilson, test episodes "
                             "pooled over seeds): " + (", ".join(flagged) or "none")]))
+
+    # Table I per run: what each learned cell is made of, beside the best constant action and the rule.
+    out.append(table1_runs(used, references, args, common))
 
     # Table II: collision % of IntNet and IC3Net vs CAV count (intersection, H = 2, scheduler on).
     rows, csv_rows, missing, used = [], [], [], []

@@ -177,6 +177,32 @@ def test_learned_cell_that_does_not_beat_the_best_constant_is_flagged(tmp_path):
     assert evaluate.beats_floor([fake_result("highway", "x", 0, 99.0)], 92.0) is True
 
 
+def test_table1_runs_lists_each_learned_run_beside_the_best_constant_and_the_rule(tmp_path):
+    """table1_runs.md: one row per learned main-setting run with its entropy, critic and action shares,
+    then the scenario's best constant action and the rule; the † follows the run's own arrival."""
+    shares = {f: 0.0 for f in evaluate.train.ACTION_SHARE_FIELDS}
+    refs = {("merge", 3): {"constant:LANE_LEFT": {**fake_reference("constant:LANE_LEFT", 12.0, "merge"), **shares,
+                                                  "share_LANE_LEFT": 1.0},
+                           "constant:IDLE": {**fake_reference("constant:IDLE", 0.0, "merge"), **shares, "share_IDLE": 1.0},
+                           "rule": {**fake_reference("rule", 97.0, "merge"), **shares, "share_IDLE": 0.7}}}
+    learned = {**fake_result("merge", "intnet", 0, 66.0), "entropy": 0.7, "explained_variance": 0.18,
+               "discounted_team_return": 5.29, **shares, "share_FASTER": 0.64, "share_SLOWER": 0.36}
+    flat = {**fake_result("merge", "nocomm", 0, 13.0), "entropy": 0.01, "explained_variance": 0.5,
+            "discounted_team_return": 3.6, **shares, "share_LANE_LEFT": 1.0}
+    other = fake_result("merge", "intnet", 0, 90.0, horizon=4)  # not a main-setting run: not listed
+    evaluate.make_tables([learned, flat, other], evaluate.Args(results=str(tmp_path)), refs)
+    rows = [line for line in (tmp_path / "table1_runs.md").read_text().splitlines() if line.startswith("| Lane Merging")]
+    assert rows == [
+        "| Lane Merging | No Comm | 0 | 1,000 | 13 † | 87 | 3.60 | 0.01 | 0.50 | 1.00 / 0.00 / 0.00 / 0.00 / 0.00 |",
+        "| Lane Merging | IntNet (Ours) | 0 | 1,000 | 66 | 34 | 5.29 | 0.70 | 0.18 | 0.00 / 0.00 / 0.00 / 0.64 / 0.36 |",
+        "| Lane Merging | *always LANE_LEFT* | - | - | 12 | 88 | 1.00 | - | - | 1.00 / 0.00 / 0.00 / 0.00 / 0.00 |",
+        "| Lane Merging | *rule (privileged)* | - | - | 97 | 3 | 1.00 | - | - | 0.00 / 0.70 / 0.00 / 0.00 / 0.00 |"]
+    with open(tmp_path / "table1_runs.csv") as fh:
+        csv_rows = list(csv.DictReader(fh))
+    assert [(r["policy"], r["beats_best_constant"]) for r in csv_rows] == [
+        ("nocomm", "False"), ("intnet", "True"), ("constant:LANE_LEFT", ""), ("rule", "")]
+
+
 def test_tables_are_built_from_whatever_runs_exist(tmp_path):
     results = [fake_result("merge", "intnet", s, a) for s, a in ((0, 90.0), (1, 80.0))]
     results += [fake_result("merge", "intnet", 0, 50.0, horizon=4)]
