@@ -1,0 +1,232 @@
+"""All the training runs of one of the paper's tables (or figures) in one command, resumable.
+
+    python sweep.py table1                      # Table I + Figs. 4-5: 5 methods x 4 scenario columns x 3 seeds
+    python sweep.py table2 --episodes 20000     # Table II + Fig. 6b: IntNet and IC3Net, 2..10 CAVs
+    python sweep.py table3                      # Table III: IntNet with and without the scheduler
+    python sweep.py fig8                        # Fig. 8: IntNet on the merge, H = 1..6
+    python sweep.py all --dry-run               # print every train.py command and what it would do
+    python sweep.py table1 --address auto       # fan the runs out over a running Ray cluster
+
+Each run is one `python train.py ...` process, the exact command the README gives for that table,
+with `--learner-threads 1` (one core per run). A run whose folder already holds a checkpoint is
+continued with `--resume` (exact, see train.py) up to the budget, and a run that has reached it is
+skipped, so a sweep that was stopped (a session's end, a Ctrl-C, a crash) is finished by running
+the same command again. Runs shared between tables (Table I's intersection IntNet run is also
+Table II's 4-CAV cell, Table III's "Scheduler" row and nothing else) are one run folder.
+
+Where the runs execute:
+- Ray installed (`pip install "ray[default]"`, an optional extra, not in requirements.txt): each run
+  is a Ray task that asks for `--cpus-per-run` CPUs. Without `--address` Ray starts on this machine
+  and uses its cores (so 2 runs at a time on 2 cores); with `--address auto` or `--address
+  HOST:PORT` it joins an existing cluster (`ray start --head` on one machine, `ray start
+  --address ...` on the others) and the runs spread over every node. On a cluster, `--out` must
+  be a folder that every node sees at the same path (NFS or similar) and every node needs this
+  repository and its requirements at the same path: the tasks run train.py where they land.
+- Ray not installed, or `--no-ray`: the runs go one after another in this process's machine.
+
+Then `python evaluate.py --runs <out>` fills the tables from the run folders.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+METHODS = ("nocomm", "ic3net", "commnet", "magic", "intnet")  # Table I's row order
+TABLE1_SCENARIOS = ("highway", "intersection", "merge", "highway-far")  # highway-far: this project's extra column
+TABLE2_CAVS = (2, 4, 6, 8, 10)
+FIG8_HORIZONS = (1, 2, 3, 4, 5, 6)
+PAPER_EPISODES = 100_000  # §IV: IntNet reaches high success by 100k episodes (the baselines need about 200k)
+TABLES = ("table1", "table2", "table3", "fig8")
+
+
+@dataclass(frozen=True)
+class Run:
+    """One training run: the flags that define it (train.py's) and its folder under --out."""
+
+    flags: tuple
+
+    @property
+    def name(self) -> str:
+        """train.py's default run folder name for these flags (train.default_run_name)."""
+        import env
+        import train
+
+        args, _ = train.parse_args(list(self.flags))
+        return train.default_run_name(args, env.SCENARIOS[args.scenario]["n_cavs"])
+
+
+def table_runs(table: str, seeds) -> list[Run]:
+    """The runs of one table, as the README's "Reproducing the paper's tables" lists them."""
+    runs = []
+    for s in seeds:
+        seed = ("--seed", str(s))
+        if table == "table1":
+            runs += [Run(("--scenario", sc, "--method", m) + seed) for sc in TABLE1_SCENARIOS for m in METHODS]
+        elif table == "table2":
+            runs += [Run(("--scenario", "intersection", "--method", m) + (() if n == 4 else ("--n-agents", str(n))) + seed)
+                     for m in ("intnet", "ic3net") for n in TABLE2_CAVS]
+        elif table == "table3":
+            runs += [Run(("--scenario", "intersection", "--method", "intnet") + extra + seed) for extra in ((), ("--no-scheduler",))]
+        elif table == "fig8":
+            runs += [Run(("--scenario", "merge", "--method", "intnet") + (() if h == 2 else ("--horizon", str(h))) + seed)
+                     for h in FIG8_HORIZONS]
+        else:
+            raise ValueError(f"unknown table {table!r}; valid: {', '.join(TABLES)} or all")
+    return runs
+
+
+def episodes_done(run_dir: str) -> int:
+    """Training episodes a run folder's checkpoint holds (0 without one)."""
+    path = os.path.join(run_dir, "checkpoint.pt")
+    if not os.path.exists(path):
+        return 0
+    import train
+
+    return int(train.load_checkpoint(path)["episodes"])
+
+
+def command(run: Run, out: str, episodes: int, extra: tuple) -> tuple[list[str], str]:
+    """(train.py argv, what it does) for a run: start it, continue it, or nothing when it is done."""
+    run_dir = os.path.join(out, run.name)
+    done = episodes_done(run_dir)
+    if done >= episodes:
+        return [], f"done ({done:,} episodes)"
+    if done > 0:
+        return ([sys.executable, "train.py", "--resume", run_dir, "--episodes", str(episodes)],
+                f"resume at {done:,} -> {episodes:,} episodes")
+    if os.path.exists(run_dir):
+        raise RuntimeError(f"{run_dir} exists but holds no checkpoint.pt; move it away (train.py would refuse it too)")
+    return ([sys.executable, "train.py", *run.flags, "--episodes", str(episodes), "--out", out,
+             "--learner-threads", "1", *extra], f"start -> {episodes:,} episodes")
+
+
+def run_one(argv: list[str], log_path: str) -> tuple[int, float]:
+    """Run one train.py process (its progress bar and messages go to log_path). -> (exit code, seconds)"""
+    start = time.time()
+    with open(log_path, "a") as log:
+        log.write("$ " + shlex.join(argv) + "\n")
+        log.flush()
+        rc = subprocess.run(argv, cwd=HERE, stdout=log, stderr=subprocess.STDOUT).returncode
+    return rc, time.time() - start
+
+
+def have_ray() -> bool:
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def run_all(todo: list[tuple[str, list[str], str]], use_ray: bool, address, cpus_per_run: float) -> dict:
+    """Run (name, argv, log) triples; -> {name: (exit code, seconds)}."""
+    from tqdm import tqdm
+
+    results = {}
+    bar = tqdm(total=len(todo), desc="runs", unit="run")
+    if not use_ray:
+        for name, argv, log in todo:
+            bar.set_postfix_str(name)
+            results[name] = run_one(argv, log)
+            bar.update()
+        bar.close()
+        return results
+    import ray
+
+    ray.init(address=address, include_dashboard=False, log_to_driver=False,
+             **({} if address else {"num_cpus": max(os.cpu_count() or 1, 1)}))
+    remote = ray.remote(num_cpus=cpus_per_run)(run_one)
+    pending = {remote.remote(argv, log): name for name, argv, log in todo}
+    while pending:
+        ready, _ = ray.wait(list(pending), num_returns=1)
+        for ref in ready:
+            name = pending.pop(ref)
+            results[name] = ray.get(ref)
+            bar.set_postfix_str(name)
+            bar.update()
+    bar.close()
+    ray.shutdown()
+    return results
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("table", choices=TABLES + ("all",), help="which table's runs (all = every table's, each run once)")
+    parser.add_argument("--seeds", default="0,1,2", help="comma-separated run seeds (the paper: three) (default: 0,1,2)")
+    parser.add_argument("--episodes", type=int, default=PAPER_EPISODES,
+                        help=f"training budget of every run, in episodes (default: the paper's {PAPER_EPISODES:,})")
+    parser.add_argument("--out", default="runs", help="parent folder of the run folders (default: runs)")
+    parser.add_argument("--address", default=None,
+                        help="Ray cluster to join (auto, or HOST:PORT); default: Ray on this machine's cores")
+    parser.add_argument("--cpus-per-run", type=float, default=1.0, help="CPUs each Ray task asks for (default: 1)")
+    parser.add_argument("--no-ray", action="store_true", help="run one after another even when Ray is installed")
+    parser.add_argument("--dry-run", action="store_true", help="print each run's command and what it would do, run nothing")
+    parser.add_argument("--train-flags", default="",
+                        help="extra train.py flags for runs that start, one string (write a single flag as "
+                             "--train-flags=--table-v; several: --train-flags '--backend highway-env --table-v')")
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    except ValueError:
+        parser.error(f"--seeds must be comma-separated integers, got {args.seeds!r}")
+    if not seeds:
+        parser.error("--seeds is empty")
+    if args.episodes <= 0:
+        parser.error(f"--episodes must be a positive integer, got {args.episodes}")
+    if args.cpus_per_run <= 0:
+        parser.error(f"--cpus-per-run must be positive, got {args.cpus_per_run}")
+    use_ray = have_ray() and not args.no_ray
+    if args.address and not have_ray():
+        parser.error("--address needs Ray: pip install 'ray[default]'")
+    extra = tuple(shlex.split(args.train_flags))
+    import train
+
+    try:  # the extra flags are checked once, as train.py would check them
+        train.parse_args(["--scenario", "merge", *extra])
+    except SystemExit:
+        parser.error(f"--train-flags {args.train_flags!r} is not valid for train.py (see python train.py --help)")
+
+    runs, seen = [], set()
+    for table in (TABLES if args.table == "all" else (args.table,)):
+        for run in table_runs(table, seeds):
+            if run.name not in seen:
+                seen.add(run.name)
+                runs.append(run)
+    os.makedirs(args.out, exist_ok=True)
+    todo = []
+    for run in runs:
+        argv, what = command(run, args.out, args.episodes, extra)
+        print(f"{run.name:34s} {what}" + (f"\n    {shlex.join(argv[1:])}" if args.dry_run and argv else ""))
+        if argv:
+            todo.append((run.name, argv, os.path.join(args.out, run.name + ".log")))
+    where = "nothing to run" if not todo else (
+        f"{len(todo)} runs on Ray ({args.address or 'this machine'})" if use_ray else f"{len(todo)} runs one after another")
+    print(where + (" (dry run)" if args.dry_run else ""))
+    if args.dry_run or not todo:
+        return 0
+    results = run_all(todo, use_ray, args.address, args.cpus_per_run)
+    failed = {name: rc for name, (rc, _) in results.items() if rc != 0}
+    for name, (rc, seconds) in sorted(results.items()):
+        print(f"{name:34s} exit {rc}  {seconds / 60:.1f} min  log: {os.path.join(args.out, name + '.log')}")
+    if failed:
+        print(f"{len(failed)} run(s) failed: {', '.join(sorted(failed))}; run the same command again to continue them",
+              file=sys.stderr)
+        return 1
+    print(f"all runs done; next: python evaluate.py --runs {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,92 @@
+"""sweep.py: which runs each table needs, and that a sweep starts, skips and resumes real runs.
+
+The real sweeps use tiny budgets (intersection episodes, 2 streams, 10 env steps per update).
+"""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import sweep  # noqa: E402
+import train  # noqa: E402
+
+TINY = "--batch-size 10 --streams 2 --no-tensorboard"
+
+
+def names(table, seeds=(0,)):
+    return [r.name for r in sweep.table_runs(table, seeds)]
+
+
+def test_each_table_lists_the_readme_runs():
+    t1 = names("table1", (0, 1, 2))
+    assert len(t1) == 5 * 4 * 3 and len(set(t1)) == len(t1)
+    assert "intersection__intnet__0" in t1 and "highway-far__magic__2" in t1
+    assert names("table2") == [f"intersection__{m}{'' if n == 4 else f'-n{n}'}__0" for m in ("intnet", "ic3net")
+                               for n in (2, 4, 6, 8, 10)]
+    assert names("table3") == ["intersection__intnet__0", "intersection__intnet-nosched__0"]
+    assert names("fig8") == [f"merge__intnet{'' if h == 2 else f'-H{h}'}__0" for h in range(1, 7)]
+    # shared runs are one folder: Table I's intersection IntNet run is Table II's 4-CAV and Table III's scheduler run
+    every = {n for t in sweep.TABLES for n in names(t, (0, 1, 2))}
+    assert len(every) == 60 + 8 * 3 + 1 * 3 + 5 * 3
+
+
+def test_run_names_are_train_py_folders():
+    run = sweep.Run(("--scenario", "intersection", "--method", "ic3net", "--n-agents", "8", "--seed", "1"))
+    args, _ = train.parse_args(list(run.flags))
+    assert run.name == "intersection__ic3net-n8__1" == train.default_run_name(args, 4)
+
+
+def sweep_cmd(*flags):
+    return subprocess.run([sys.executable, "sweep.py", *flags], cwd=ROOT, capture_output=True, text=True, timeout=400)
+
+
+def test_sweep_starts_skips_and_resumes_runs(tmp_path):
+    """Without Ray: both Table III runs start, a second call skips them, a larger budget resumes them
+    exactly where their checkpoints stopped."""
+    out = tmp_path / "runs"
+    first = sweep_cmd("table3", "--seeds", "0", "--episodes", "4", "--out", str(out), "--no-ray", "--train-flags", TINY)
+    assert first.returncode == 0, first.stdout + first.stderr
+    for name in ("intersection__intnet__0", "intersection__intnet-nosched__0"):
+        assert sweep.episodes_done(str(out / name)) >= 4
+        assert (out / f"{name}.log").exists()
+    config = train.load_checkpoint(str(out / "intersection__intnet-nosched__0"))["config"]
+    assert config["no_scheduler"] and config["batch_size"] == 10 and config["learner_threads"] == 1
+    again = sweep_cmd("table3", "--seeds", "0", "--episodes", "4", "--out", str(out), "--no-ray")
+    assert again.returncode == 0 and "nothing to run" in again.stdout and again.stdout.count("done (") == 2
+    done = {n: sweep.episodes_done(str(out / n)) for n in ("intersection__intnet__0", "intersection__intnet-nosched__0")}
+    budget = max(done.values()) + 10  # an update holds whole episodes, so a run may pass its budget a little
+    more = sweep_cmd("table3", "--seeds", "0", "--episodes", str(budget), "--out", str(out), "--no-ray", "--dry-run")
+    for n, before in done.items():
+        assert f"{n:34s} resume at {before:,} -> {budget:,} episodes" in more.stdout
+    assert more.stdout.count("--resume") == 2
+    assert {n: sweep.episodes_done(str(out / n)) for n in done} == done  # a dry run runs nothing
+    more = sweep_cmd("table3", "--seeds", "0", "--episodes", str(budget), "--out", str(out), "--no-ray")
+    assert more.returncode == 0, more.stdout + more.stderr
+    assert all(sweep.episodes_done(str(out / n)) >= budget for n in done)
+
+
+@pytest.mark.parametrize("flags, expected", [
+    (["table9"], "invalid choice: 'table9'"),
+    (["table1", "--seeds", "a,b"], "--seeds must be comma-separated integers"),
+    (["table1", "--episodes", "0"], "--episodes must be a positive integer"),
+    (["table1", "--train-flags", "--bogus 1"], "is not valid for train.py"),
+])
+def test_bad_flags_exit_2(flags, expected):
+    result = sweep_cmd(*flags, "--dry-run")
+    assert result.returncode == 2 and expected in result.stderr, result.stderr
+
+
+def test_sweep_on_ray_with_two_cpus(tmp_path):
+    """Ray (optional extra): the same runs as Ray tasks on this machine."""
+    pytest.importorskip("ray")
+    out = tmp_path / "runs"
+    result = sweep_cmd("table3", "--seeds", "0", "--episodes", "3", "--out", str(out), "--train-flags", TINY)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert "2 runs on Ray (this machine)" in result.stdout
+    for name in ("intersection__intnet__0", "intersection__intnet-nosched__0"):
+        assert sweep.episodes_done(str(out / name)) >= 3
