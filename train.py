@@ -15,19 +15,22 @@ Shapes: B streams (envs stepped together), T time steps, N agents (CAVs), O obse
 A actions, R communication rounds.
 
 Implementation details (paper Table V and IC3Net/MAGIC, whose trainer IntNet builds on):
-  1. one update = whole episodes from each of `streams` envs until each has >= batch_size (200,
-     Table V) env steps: IC3Net's and MAGIC's trainers collect batch_size steps in each of their
-     nprocesses workers and sum the gradients (README "Batch"); collect_rollout
+  1. one update = whole episodes from each of `streams` envs until each has >= batch_size env
+     steps, as IC3Net's and MAGIC's trainers collect batch_size steps in each of their nprocesses
+     workers and sum the gradients (README "Batch"); 25 by default, Table V's 200 with --table-v;
+                                                                                 collect_rollout
   2. Monte-Carlo returns R_t = r_t + gamma R_{t+1}, gamma = 0.9, cut at every episode's end
      (a stream plays its episodes back to back);          episode_returns / credited_returns
   3. A2C, Eq. (7): advantage R - V (V detached), value loss weighted by value_coeff = 0.01,
-     summed over agent-steps and divided by the number of env steps (MAGIC); actor_critic_loss
+     summed over agent-steps and divided by the number of env steps (MAGIC); by default (not in
+     the paper, README "What a learner needs") the advantage is standardised per update and an
+     entropy bonus of 0.05 is added; --table-v = Eq. (7) as written;    actor_critic_loss
   4. the observation predictor f_obs is trained at the same time on the same transitions
      (Eq. 6), masked to agents that act at t and have a real observation at t+1; compute_losses
-  5. model.reward_type picks the reward: "team" = the team reward (mean over CAVs) broadcast to
-     every agent, "individual" = each CAV's own;                                episode_returns
-  6. RMSprop(alpha=0.97, eps=1e-6) as MAGIC, lr 1e-4 as Table V; no gradient clipping and no
-     entropy bonus by default (MAGIC's defaults);                               make_optimizer
+  5. model.reward_type picks the reward (--reward overrides it, a diagnostic): "team" = the team
+     reward (mean over CAVs) broadcast to every agent, "individual" = each CAV's own; episode_returns
+  6. RMSprop(alpha=0.97, eps=1e-6) as MAGIC, lr 1e-3 (Table V's 1e-4 with --table-v); no
+     gradient clipping (MAGIC's default);                                       make_optimizer
   7. the rollout runs the model with gradients, so the loss differentiates exactly the actions
      taken (no second pass);                                                    collect_rollout
   8. seeds: training episode k (counted over all streams, in the order they start) uses the env
@@ -68,6 +71,7 @@ METHODS = {
 SCENARIO_NAMES = ("highway", "intersection", "merge", "highway-far")  # env.SCENARIOS; highway-far: a variant
 HORIZONS = range(1, 7)  # Fig. 8 explores H = 1..6
 OPTIMIZERS = ("rmsprop", "adam")
+REWARDS = ("method", "team", "individual")
 CHANNEL_MODELS = ("independent", "gilbert")  # channel.CHANNEL_MODELS (not imported here: keeps --help light)
 ENV_VERSIONS = ("v2", "v1")  # env.VERSIONS (not imported here: env.py pulls in highway-env)
 EVAL_SEED_OFFSET = 10**9
@@ -128,6 +132,10 @@ class Args:
     IC3Net/MAGIC; --no-advantage-norm or --table-v = Eq. (7) as written)"""
     entropy_coeff: float = 0.05
     """entropy bonus weight (the paper names none; IC3Net/MAGIC default to 0, as --table-v)"""
+    reward: str = "method"
+    """reward each agent is trained on: method (its paper's: the team reward for IntNet, CommNet and No-Comm,
+    the agent's own for IC3Net and MAGIC) | team | individual (a diagnostic, not in the paper; run name
+    suffix -rteam / -rindividual)"""
     table_v: bool = False
     """train with the paper's Table V settings instead of this project's defaults (README "What a learner
     needs"): --lr 1e-4 --batch-size 200 --no-advantage-norm --entropy-coeff 0; flags given explicitly still win"""
@@ -206,7 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__.split("\n")[0],
         epilog=f"Training episode k uses the env seed drawn from SeedSequence([seed, k]) (env seeds "
         f"< 10**9); evaluate.py uses env seeds >= {EVAL_SEED_OFFSET}, so the two never overlap.",
-        choices={"scenario": SCENARIO_NAMES, "method": tuple(METHODS), "horizon": tuple(HORIZONS), "optimizer": OPTIMIZERS,
+        choices={"scenario": SCENARIO_NAMES, "method": tuple(METHODS), "horizon": tuple(HORIZONS), "optimizer": OPTIMIZERS, "reward": REWARDS,
                  "env_version": ENV_VERSIONS, "channel_model": CHANNEL_MODELS, "backend": BACKENDS},
     )
 
@@ -679,6 +687,8 @@ def default_run_name(args: Args, default_n_cavs: int) -> str:
         variant += f"-H{args.horizon}"
     if args.no_scheduler:
         variant += "-nosched"
+    if args.reward != "method":
+        variant += f"-r{args.reward}"
     channel = trained_channel(dataclasses.asdict(args))
     if channel != "none":  # e.g. merge__intnet-p0.2__0
         variant += f"-{channel}"
@@ -876,6 +886,7 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
     torch.manual_seed(args.seed)
     cfg = model_config(args)
     model = build_model(args.method, obs_dim, n_actions, cfg)
+    reward_type = model.reward_type if args.reward == "method" else args.reward
     optimizer = make_optimizer(model, args)
     envs = make_envs(args)  # the B streams; every update starts each one at a fresh episode
     progress = dict(episodes=0, updates=0, env_steps=0, wall_s=0.0, episodes_started=0, stream_episodes=None)
@@ -894,7 +905,7 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
         envs.restart(progress["stream_episodes"], progress["episodes_started"])
     config = {"args": dataclasses.asdict(args), "model_config": dataclasses.asdict(cfg),
               "obs_dim": obs_dim, "n_actions": n_actions, "n_agents": n_agents, "model_class": ".".join(METHODS[args.method]),
-              "reward_type": model.reward_type, "torch": torch.__version__}
+              "reward_type": reward_type, "torch": torch.__version__}
     with open(os.path.join(run_dir, "config.json"), "w") as fh:
         json.dump(config, fh, indent=2)
 
@@ -944,7 +955,7 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
             t1 = time.time()
 
             # 2. Learn: one A2C step on the whole rollout (Eq. 7 + Eq. 6).
-            losses = compute_losses(rollout, model.reward_type, args)
+            losses = compute_losses(rollout, reward_type, args)
             loss = losses["loss"]
             if args.debug_nan_at_update == progress["updates"] + 1:
                 loss = loss * float("nan")
