@@ -307,3 +307,15 @@ def test_runs_saved_before_advantage_norm_load_with_the_raw_advantage():
     old = {k: v for k, v in train.Args().__dict__.items() if k not in ("advantage_norm", "table_v")}
     assert train.saved_args(old).advantage_norm is False
     assert train.saved_args({**old, "advantage_norm": True}).advantage_norm is True
+
+
+def test_reward_override_is_recorded_and_named(tmp_path):
+    """--reward individual trains No-Comm (a team-reward method) on each CAV's own reward: the run's
+    name and config say so, and evaluate.py reads the reward type from the config."""
+    args, _ = train.parse_args(["--method", "nocomm", "--reward", "individual"])
+    assert train.default_run_name(args, 4) == "highway__nocomm-rindividual__0"
+    assert train.default_run_name(train.parse_args(["--method", "nocomm"])[0], 4) == "highway__nocomm__0"
+    result = run_train(*TINY, "--method", "nocomm", "--reward", "individual", "--episodes", "2", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    config = json.loads((tmp_path / "intersection__nocomm-rindividual__0" / "config.json").read_text())
+    assert config["reward_type"] == "individual" and config["args"]["reward"] == "individual"
