@@ -208,7 +208,7 @@ def bench_model(repeats: int, episodes: int = 5, steps: int = 40, n_agents: int 
 def bench_train(episodes: int, repeats: int, scenario: str = "highway") -> None:
     """Training throughput, learning included, of the one training loop on each simulator.
 
-    Runs the real `train.py` (Table V settings, its default --streams and --batch-size) in a
+    Runs the real `train.py` (its default settings, --streams and --batch-size included) in a
     subprocess for `episodes` episodes into a temporary folder, once with --backend highway-env
     (B env.py envs) and once with --backend engine, for IntNet and No-Comm, and reads each
     progress.csv with train.throughput (the first update, which includes start-up and numba's
