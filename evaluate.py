@@ -575,7 +575,7 @@ def table1_runs(runs: list[dict], references: dict, args: Args, common: str) -> 
                         "Action shares L / I / R / F / S"], rows, csv_rows,
                        [common, "each scenario's learned runs, then its best constant action (by arrival) and the "
                         "privileged rule on the same test seeds", "entropy: mean entropy of the policy on the test "
-                        "episodes (ln 5 = 1.61 is uniform); explained variance: 1 - Var(R - V) / Var(R) of the critic on "
+                        "episodes (ln 5 = 1.61 is uniform over the actions; IC3Net's adds its gate's, up to ln 10); explained variance: 1 - Var(R - V) / Var(R) of the critic on "
                         "the test episodes' credited returns", "† as in Table I"])
 
 

@@ -11,8 +11,10 @@ Each run is one `python train.py ...` process, the exact command the README give
 with `--learner-threads 1` (one core per run). A run whose folder already holds a checkpoint is
 continued with `--resume` (exact, see train.py) up to the budget, and a run that has reached it is
 skipped, so a sweep that was stopped (a session's end, a Ctrl-C, a crash) is finished by running
-the same command again. Runs shared between tables (Table I's intersection IntNet run is also
-Table II's 4-CAV cell, Table III's "Scheduler" row and nothing else) are one run folder.
+the same command again. Runs shared between tables are one run folder (Table I's intersection
+IntNet and IC3Net runs are Table II's 4-CAV cells, the IntNet one also Table III's "Scheduler" row;
+Table I's merge IntNet run is Fig. 8's H = 2). `--train-flags` become part of every run's flags,
+so a run's folder name follows them as train.py names it (e.g. --reward individual -> -rindividual).
 
 Where the runs execute:
 - Ray installed (`pip install "ray[default]"`, an optional extra, not in requirements.txt): each run
@@ -92,8 +94,10 @@ def episodes_done(run_dir: str) -> int:
     return int(train.load_checkpoint(path)["episodes"])
 
 
-def command(run: Run, out: str, episodes: int, extra: tuple) -> tuple[list[str], str]:
-    """(train.py argv, what it does) for a run: start it, continue it, or nothing when it is done."""
+def command(run: Run, out: str, episodes: int) -> tuple[list[str], str]:
+    """(train.py argv, what it does) for a run: start it, continue it, or nothing when it is done.
+    A folder without a checkpoint (a run killed before its first one) is started afresh: train.py
+    only refuses folders that hold a checkpoint."""
     run_dir = os.path.join(out, run.name)
     done = episodes_done(run_dir)
     if done >= episodes:
@@ -101,10 +105,9 @@ def command(run: Run, out: str, episodes: int, extra: tuple) -> tuple[list[str],
     if done > 0:
         return ([sys.executable, "train.py", "--resume", run_dir, "--episodes", str(episodes)],
                 f"resume at {done:,} -> {episodes:,} episodes")
-    if os.path.exists(run_dir):
-        raise RuntimeError(f"{run_dir} exists but holds no checkpoint.pt; move it away (train.py would refuse it too)")
+    what = "restart (no checkpoint yet)" if os.path.exists(run_dir) else "start"
     return ([sys.executable, "train.py", *run.flags, "--episodes", str(episodes), "--out", out,
-             "--learner-threads", "1", *extra], f"start -> {episodes:,} episodes")
+             "--learner-threads", "1"], f"{what} -> {episodes:,} episodes")
 
 
 def run_one(argv: list[str], log_path: str) -> tuple[int, float]:
@@ -148,7 +151,11 @@ def run_all(todo: list[tuple[str, list[str], str]], use_ray: bool, address, cpus
         ready, _ = ray.wait(list(pending), num_returns=1)
         for ref in ready:
             name = pending.pop(ref)
-            results[name] = ray.get(ref)
+            try:
+                results[name] = ray.get(ref)
+            except Exception as err:  # the task itself failed (a node lost, ...): report it, go on
+                print(f"{name}: Ray task failed: {err}", file=sys.stderr)
+                results[name] = (-1, 0.0)
             bar.set_postfix_str(name)
             bar.update()
     bar.close()
@@ -191,6 +198,7 @@ def main(argv=None) -> int:
     if args.address and not have_ray():
         parser.error("--address needs Ray: pip install 'ray[default]'")
     extra = tuple(shlex.split(args.train_flags))
+    args.out = os.path.abspath(args.out)  # train.py runs in this folder: resolve the runs' folder once
     import train
 
     try:  # the extra flags are checked once, as train.py would check them
@@ -201,13 +209,14 @@ def main(argv=None) -> int:
     runs, seen = [], set()
     for table in (TABLES if args.table == "all" else (args.table,)):
         for run in table_runs(table, seeds):
+            run = Run(run.flags + extra)  # the extra flags are part of the run (and of its folder name)
             if run.name not in seen:
                 seen.add(run.name)
                 runs.append(run)
     os.makedirs(args.out, exist_ok=True)
     todo = []
     for run in runs:
-        argv, what = command(run, args.out, args.episodes, extra)
+        argv, what = command(run, args.out, args.episodes)
         print(f"{run.name:34s} {what}" + (f"\n    {shlex.join(argv[1:])}" if args.dry_run and argv else ""))
         if argv:
             todo.append((run.name, argv, os.path.join(args.out, run.name + ".log")))

@@ -112,7 +112,7 @@ class Args:
     n_agents: Optional[int] = None
     """number of CAVs (default: the scenario's, Table IV; Table II uses 2..10 in the intersection)"""
     out: str = "runs"
-    """parent folder of the run folder <out>/<scenario>__<method>[-n<N>][-H<h>][-nosched]__<seed>/ (suffixes only
+    """parent folder of the run folder <out>/<scenario>__<method>[-n<N>][-H<h>][-nosched][-r<reward>][-tablev]__<seed>/ (suffixes only
     for non-default settings)"""
     resume: Optional[str] = None
     """run folder (or its checkpoint.pt) to continue exactly; --episodes may raise the budget"""
@@ -689,6 +689,8 @@ def default_run_name(args: Args, default_n_cavs: int) -> str:
         variant += "-nosched"
     if args.reward != "method":
         variant += f"-r{args.reward}"
+    if args.table_v:
+        variant += "-tablev"
     channel = trained_channel(dataclasses.asdict(args))
     if channel != "none":  # e.g. merge__intnet-p0.2__0
         variant += f"-{channel}"
@@ -828,7 +830,12 @@ def resolve_resume(args: Args, explicit: set) -> tuple[Args, dict]:
     """Continue a run: its saved config wins; only --episodes (the budget) may change."""
     ckpt = load_checkpoint(args.resume)
     saved = saved_args(ckpt["config"])
-    for name in sorted(explicit - {"resume", "episodes"}):
+    if "table_v" in explicit:  # --table-v on resume: the run must have Table V's settings, however it got them
+        for name, value in TABLE_V_SETTINGS.items():
+            if getattr(saved, name) != value and name not in explicit:
+                raise ValueError(f"--table-v conflicts with the resumed run's --{name.replace('_', '-')} "
+                                 f"{getattr(saved, name)}; only --episodes may change on --resume")
+    for name in sorted(explicit - {"resume", "episodes", "table_v"}):
         if getattr(args, name) != getattr(saved, name):
             raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)} conflicts with the "
                              f"resumed run's value {getattr(saved, name)}; only --episodes may change on --resume")

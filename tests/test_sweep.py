@@ -41,6 +41,17 @@ def test_run_names_are_train_py_folders():
     assert run.name == "intersection__ic3net-n8__1" == train.default_run_name(args, 4)
 
 
+def test_extra_flags_are_part_of_the_run_and_its_folder(tmp_path):
+    """--train-flags that change train.py's folder name change sweep's too, so a rerun finds the run;
+    a folder without a checkpoint (killed before its first one) is started again, not refused."""
+    run = sweep.Run(("--scenario", "merge", "--method", "nocomm", "--seed", "0", "--reward", "individual", "--table-v"))
+    assert run.name == "merge__nocomm-rindividual-tablev__0"
+    (tmp_path / run.name).mkdir()
+    argv, what = sweep.command(run, str(tmp_path), 100)
+    assert what == "restart (no checkpoint yet) -> 100 episodes"
+    assert argv[2:] == list(run.flags) + ["--episodes", "100", "--out", str(tmp_path), "--learner-threads", "1"]
+
+
 def sweep_cmd(*flags):
     return subprocess.run([sys.executable, "sweep.py", *flags], cwd=ROOT, capture_output=True, text=True, timeout=400)
 
