@@ -26,6 +26,10 @@ Where the runs execute:
   repository and its requirements at the same path: the tasks run train.py where they land.
 - Ray not installed, or `--no-ray`: the runs go one after another in this process's machine.
 
+Stopping: Ctrl-C (or killing sweep.py) stops its runs. Without Ray each run gets the Ctrl-C and
+writes its checkpoint; on Ray a run may be killed with its worker and then continues from its last
+periodic checkpoint (every 500 episodes by default), losing at most those episodes.
+
 Then `python evaluate.py --runs <out>` fills the tables from the run folders.
 """
 
@@ -34,6 +38,7 @@ from __future__ import annotations
 import argparse
 import os
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -110,13 +115,30 @@ def command(run: Run, out: str, episodes: int) -> tuple[list[str], str]:
              "--learner-threads", "1"], f"{what} -> {episodes:,} episodes")
 
 
+def _child_signals() -> None:
+    """In the train.py child, before it starts: Ray's workers run with SIGINT blocked, which a child
+    would inherit (it would never see a Ctrl-C), so SIGINT and SIGTERM are unblocked and set back to
+    their defaults; and on Linux the child gets SIGTERM when its parent (the sweep, or the Ray worker)
+    dies, which train.py answers like Ctrl-C: it writes its checkpoint and exits. Where Ray kills a
+    worker's whole process group instead, the run keeps its last periodic checkpoint (train.py writes
+    them atomically, every --checkpoint-every episodes). Either way a stopped sweep leaves no run
+    behind, and the same command continues every run from its checkpoint."""
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
+
+
 def run_one(argv: list[str], log_path: str) -> tuple[int, float]:
     """Run one train.py process (its progress bar and messages go to log_path). -> (exit code, seconds)"""
     start = time.time()
     with open(log_path, "a") as log:
         log.write("$ " + shlex.join(argv) + "\n")
         log.flush()
-        rc = subprocess.run(argv, cwd=HERE, stdout=log, stderr=subprocess.STDOUT).returncode
+        rc = subprocess.run(argv, cwd=HERE, stdout=log, stderr=subprocess.STDOUT, preexec_fn=_child_signals).returncode
     return rc, time.time() - start
 
 
