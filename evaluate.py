@@ -559,13 +559,12 @@ def table1_runs(runs: list[dict], references: dict, args: Args, common: str) -> 
                          number(r.get("explained_variance"), 2), shares(r)])
             csv_rows.append({"scenario": sc, "policy": r["method"], "seed": r["seed"], "trained_episodes": r["trained_episodes"],
                              **{k: r.get(k) for k in fields}, "beats_best_constant": beats})
-        for name in [floor[0]] if floor else []:
-            for ref_name in (name, "rule"):
-                ref = refs.get(ref_name)
-                if ref is None:
-                    continue
+        for ref_name in [floor[0], "rule"] if floor else []:
+            ref = refs.get(ref_name)
+            if ref is not None:
                 rows.append([SCENARIO_LABEL[sc], REFERENCE_LABEL[ref_name], "-", "-", f"{ref['arrival_rate']:.0f}",
-                             f"{ref['collision_rate']:.0f}", number(ref.get("discounted_team_return"), 2), "-", "-", shares(ref)])
+                             f"{ref['collision_rate']:.0f}", number(ref.get("discounted_team_return"), 2), "-", "-",
+                             shares(ref)])
                 csv_rows.append({"scenario": sc, "policy": ref_name, "seed": None, "trained_episodes": None,
                                  **{k: ref.get(k) for k in fields}, "beats_best_constant": None})
     return write_table(os.path.join(args.results, "table1_runs"),

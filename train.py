@@ -229,8 +229,9 @@ def parse_args(argv=None) -> tuple[Args, set]:
     for action in parser._actions:
         action.default = argparse.SUPPRESS
     explicit = set(vars(parser.parse_args(argv)))
-    if args.table_v:  # the paper's settings for every field not given explicitly
+    if args.table_v:  # the paper's settings for every field not given explicitly; they count as given (--resume)
         args = dataclasses.replace(args, **{k: v for k, v in TABLE_V_SETTINGS.items() if k not in explicit})
+        explicit = (explicit - {"table_v"}) | set(TABLE_V_SETTINGS)
     problems = []
     for name in ("episodes", "batch_size", "streams", "checkpoint_every"):
         if getattr(args, name) <= 0:
@@ -573,7 +574,7 @@ def collect_rollout(envs, model, quota: int) -> dict:
         running &= ~(res.done & (steps >= quota))
         obs = torch.from_numpy(res.obs)
         if res.done.any():  # new episodes start in those rows: fresh recurrent state there
-            state = restart_rows(state, model.initial_state(B, N), torch.from_numpy(res.done))
+            state = restart_rows(state, initial, torch.from_numpy(res.done))
     rollout = {k: torch.from_numpy(np.stack(v, axis=1)) for k, v in record.items()}
     for key in ("log_prob", "entropy", "value"):
         rollout[key] = torch.stack(outputs[key], dim=1)
@@ -830,12 +831,7 @@ def resolve_resume(args: Args, explicit: set) -> tuple[Args, dict]:
     """Continue a run: its saved config wins; only --episodes (the budget) may change."""
     ckpt = load_checkpoint(args.resume)
     saved = saved_args(ckpt["config"])
-    if "table_v" in explicit:  # --table-v on resume: the run must have Table V's settings, however it got them
-        for name, value in TABLE_V_SETTINGS.items():
-            if getattr(saved, name) != value and name not in explicit:
-                raise ValueError(f"--table-v conflicts with the resumed run's --{name.replace('_', '-')} "
-                                 f"{getattr(saved, name)}; only --episodes may change on --resume")
-    for name in sorted(explicit - {"resume", "episodes", "table_v"}):
+    for name in sorted(explicit - {"resume", "episodes"}):
         if getattr(args, name) != getattr(saved, name):
             raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)} conflicts with the "
                              f"resumed run's value {getattr(saved, name)}; only --episodes may change on --resume")

@@ -319,3 +319,12 @@ def test_reward_override_is_recorded_and_named(tmp_path):
     assert result.returncode == 0, result.stderr
     config = json.loads((tmp_path / "intersection__nocomm-rindividual__0" / "config.json").read_text())
     assert config["reward_type"] == "individual" and config["args"]["reward"] == "individual"
+
+
+def test_resume_with_table_v_compares_the_settings_it_stands_for(short_run):
+    """--table-v on --resume means its four settings: refused for a run trained with this project's defaults."""
+    args, explicit = train.parse_args(["--resume", str(short_run), "--table-v"])
+    with pytest.raises(ValueError, match="conflicts with the resumed run's value"):
+        train.resolve_resume(args, explicit)
+    args, explicit = train.parse_args(["--resume", str(short_run)])
+    assert train.resolve_resume(args, explicit)[0].lr == 1e-3
