@@ -16,7 +16,7 @@ What it does, top to bottom:
        table2_scalability.{md,csv} Table II: collision % of IntNet and IC3Net, 2..10 CAVs
        table3_scheduler.{md,csv}  Table III: graph density and success, with/without scheduler
        fig8_horizon.{md,csv}      Fig. 8: success vs prediction horizon H (lane merging)
-       runs.csv                   every evaluated run with its metrics and training budget
+       runs.{csv,md}              every evaluated run with its metrics, training settings and budget
      Runs trained under a V2V channel (channel.py) are listed in runs.csv only; the tables hold
      runs trained on the paper's lossless links. --channel-loss/--channel-delay evaluate every run
      under a channel instead (cached per channel) into runs_ch-<channel>.csv, tables untouched;
@@ -200,6 +200,19 @@ def find_runs(roots: str, only: Optional[str] = None) -> list[dict]:
             runs.append({"dir": path, "name": os.path.basename(os.path.normpath(path)), "config": config,
                          "checkpoint": os.path.join(path, "checkpoint.pt")})
     return runs
+
+
+TRAINING_FIELDS = ("lr", "batch_size", "streams", "advantage_norm", "entropy_coeff", "value_coeff", "gamma", "reward")
+"""The learner settings listed beside each run in runs.csv / runs.md (train.Args fields)."""
+
+
+def training_settings(run: dict) -> dict:
+    """A run's learner settings (its config.json, through train.saved_args for runs saved before a
+    field existed) and its number of updates (progress.csv); derived, so never cached."""
+    args = train.saved_args(run["config"]["args"])
+    progress = read_progress(run)
+    return {**{k: getattr(args, k) for k in TRAINING_FIELDS},
+            "updates": int(progress["update"][-1]) if progress is not None else None}
 
 
 def run_key(run: dict) -> dict:
@@ -689,11 +702,37 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
         fields = ["run", "env_version", "scenario", "method", "seed", "n_agents", "horizon", "scheduler", "train_channel",
                   "eval_channel", "trained_episodes", "mode", "episodes", "eval_seeds", "arrival_rate", "collision_rate",
                   "team_return", "discounted_team_return", "graph_density", "payload_bytes", "fleet_bytes_per_step",
-                  "delivered_fraction", "links_outside_range", "entropy", "explained_variance", *train.ACTION_SHARE_FIELDS]
+                  "delivered_fraction", "links_outside_range", "entropy", "explained_variance", *train.ACTION_SHARE_FIELDS,
+                  *TRAINING_FIELDS, "updates"]
         writer = csv.DictWriter(fh, fields)
         writer.writeheader()
         writer.writerows({k: r.get(k) for k in fields} for r in all_results)
+    out.append(runs_table(all_results, args))
     return "\n".join(out)
+
+
+def runs_table(results: list[dict], args: Args) -> str:
+    """runs.md: every evaluated run, one row each, with the settings it was trained with, its budget
+    and updates, and on the test episodes its arrival, collisions, entropy, critic explained
+    variance and action shares (the same values as runs.csv)."""
+    def value(r, key, fmt):
+        v = r.get(key)
+        return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
+
+    rows = [[r["run"], value(r, "lr", "g"), value(r, "batch_size", "d"), value(r, "streams", "d"),
+             {True: "yes", False: "no"}.get(r.get("advantage_norm"), "-"), value(r, "entropy_coeff", "g"),
+             value(r, "value_coeff", "g"), value(r, "gamma", "g"), r.get("reward") or "-",
+             value(r, "trained_episodes", ","), value(r, "updates", ","), value(r, "arrival_rate", ".0f"),
+             value(r, "collision_rate", ".0f"), value(r, "entropy", ".2f"), value(r, "explained_variance", ".2f"),
+             " / ".join(value(r, f, ".2f") for f in train.ACTION_SHARE_FIELDS)] for r in results]
+    md = ["## Every evaluated run", "", "| run | lr | batch / stream | streams | adv. norm | entropy coeff | value coeff | "
+          "gamma | reward | episodes | updates | test arrival % | collision % | entropy | explained variance | "
+          "L / I / R / F / S |", "|" + "---|" * 16] + ["| " + " | ".join(row) + " |" for row in rows]
+    md += ["", f"- {args.episodes} test episodes per run, env seeds {train.EVAL_SEED_OFFSET}+i; the settings are the "
+           "run's config.json (train.py's flags), updates its progress.csv", ""]
+    with open(os.path.join(args.results, "runs.md"), "w") as fh:
+        fh.write("\n".join(md))
+    return "\n".join(md)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -707,7 +746,8 @@ def read_progress(run: dict) -> Optional[dict]:
         rows = list(csv.DictReader(fh))
     if not rows:
         return None
-    return {k: np.array([float(r[k]) for r in rows]) for k in ("episodes", "team_return", "arrival_rate", "collision_rate")}
+    return {k: np.array([float(r[k]) for r in rows]) for k in ("update", "episodes", "team_return", "arrival_rate",
+                                                                 "collision_rate")}
 
 
 def smoothed_curve(progress: dict, metric: str, window: int, grid: np.ndarray) -> np.ndarray:
@@ -1086,7 +1126,7 @@ def main(argv=None) -> int:
             if not os.path.exists(run["checkpoint"]):
                 print(f"skipping {run['name']}: no checkpoint.pt yet", file=sys.stderr)
                 continue
-            result = evaluate_run(run, args)
+            result = {**evaluate_run(run, args), **training_settings(run)}
             results.append(result)
             density = "-" if result["graph_density"] is None else f"{result['graph_density']:.2f}"
             print(f"{run['name']}: arrival {result['arrival_rate']:.1f}%  collision {result['collision_rate']:.1f}%  "
