@@ -6,6 +6,7 @@
     python sweep.py fig8                        # Fig. 8: IntNet on the merge, H = 1..6
     python sweep.py all --dry-run               # print every train.py command and what it would do
     python sweep.py table1 --address auto       # fan the runs out over a running Ray cluster
+    python sweep.py table1 --only 'intersection__*,merge__*'   # some of a table's runs (globs on folder names)
 
 Each run is one `python train.py ...` process, the exact command the README gives for that table,
 with `--learner-threads 1` (one core per run). A run whose folder already holds a checkpoint is
@@ -36,6 +37,7 @@ Then `python evaluate.py --runs <out>` fills the tables from the run folders.
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import os
 import shlex
 import signal
@@ -197,6 +199,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--cpus-per-run", type=float, default=1.0, help="CPUs each Ray task asks for (default: 1)")
     parser.add_argument("--no-ray", action="store_true", help="run one after another even when Ray is installed")
     parser.add_argument("--dry-run", action="store_true", help="print each run's command and what it would do, run nothing")
+    parser.add_argument("--only", default="",
+                        help="comma-separated globs on run folder names: run only the matching runs, in the table's "
+                             "order (e.g. 'intersection__*,merge__*' or '*__intnet__*'); default: every run")
     parser.add_argument("--train-flags", default="",
                         help="extra train.py flags for runs that start, one string (write a single flag as "
                              "--train-flags=--table-v; several: --train-flags '--backend highway-env --table-v')")
@@ -235,6 +240,13 @@ def main(argv=None) -> int:
             if run.name not in seen:
                 seen.add(run.name)
                 runs.append(run)
+    if args.only:
+        globs = [g.strip() for g in args.only.split(",") if g.strip()]
+        matching = [run for run in runs if any(fnmatch.fnmatchcase(run.name, g) for g in globs)]
+        if not matching:
+            parser.error(f"--only {args.only!r} matches none of the {len(runs)} run folders of {args.table} "
+                         f"(names look like {runs[0].name}; see --dry-run without --only)")
+        runs = matching
     os.makedirs(args.out, exist_ok=True)
     todo = []
     for run in runs:

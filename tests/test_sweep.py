@@ -81,7 +81,17 @@ def test_sweep_starts_skips_and_resumes_runs(tmp_path):
     assert all(sweep.episodes_done(str(out / n)) >= budget for n in done)
 
 
+def test_only_keeps_the_matching_runs_in_table_order(tmp_path):
+    result = sweep_cmd("table1", "--seeds", "0,1", "--only", "merge__*,*__intnet__1", "--out", str(tmp_path), "--dry-run")
+    assert result.returncode == 0, result.stderr
+    listed = [line.split()[0] for line in result.stdout.splitlines() if "-> 100,000 episodes" in line]
+    assert listed == ([f"merge__{m}__0" for m in sweep.METHODS] + ["highway__intnet__1", "intersection__intnet__1"] +
+                      [f"merge__{m}__1" for m in sweep.METHODS] + ["highway-far__intnet__1"])
+    assert "13 runs" in result.stdout
+
+
 @pytest.mark.parametrize("flags, expected", [
+    (["table3", "--only", "merge__*"], "--only 'merge__*' matches none of the 6 run folders of table3"),
     (["table9"], "invalid choice: 'table9'"),
     (["table1", "--seeds", "a,b"], "--seeds must be comma-separated integers"),
     (["table1", "--episodes", "0"], "--episodes must be a positive integer"),
