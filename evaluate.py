@@ -61,6 +61,7 @@ METHOD_ORDER = ["nocomm", "ic3net", "commnet", "magic", "intnet"]  # Table I's r
 METHOD_LABEL = {"nocomm": "No Comm", "ic3net": "IC3Net", "commnet": "CommNet", "magic": "MAGIC", "intnet": "IntNet (Ours)"}
 SCENARIO_LABEL = {"highway": "Highway", "intersection": "Intersection", "merge": "Lane Merging",
                   "highway-far": "Highway 1000 m (variant)"}
+PAPER_SCENARIOS = ("highway", "intersection", "merge")  # Table I's columns in the paper (highway-far is ours)
 TABLE2_CAVS = [2, 4, 6, 8, 10]
 FIG8_HORIZONS = [1, 2, 3, 4, 5, 6]
 EVAL_FORMAT = 4  # cached evaluations of an older format are recomputed (3: v1 individual-reward critics judged on
@@ -457,12 +458,75 @@ def aggregate(values: list[float]) -> tuple[float, float, int]:
     return float(np.mean(values)), float(np.std(values, ddof=1)) if len(values) > 1 else float("nan"), len(values)
 
 
-def cell(values: list[float], digits: int = 1) -> str:
+def cell(values: list[float], digits: int = 1, ci: Optional[tuple] = None) -> str:
+    """'mean ± std (n=seeds)', with ' [low, high]' (the bootstrap 95% CI) when `ci` is given and finite."""
     mean, std, n = aggregate(values)
     if n == 0:
         return "-"
     text = f"{mean:.{digits}f}" + (f" ± {std:.{digits}f}" if n > 1 else "")
+    if ci is not None and not any(math.isnan(x) for x in ci):
+        text += f" [{ci[0]:.{digits}f}, {ci[1]:.{digits}f}]"
     return f"{text} (n={n})"
+
+
+# The 95% interval beside mean ± std. Three seeds give a sample std that is itself very uncertain, and a
+# run's rate is an estimate from 100 test episodes, so the interval is a bootstrap in two stages, the way
+# rliable (Agarwal et al., NeurIPS 2021) bootstraps: within every stratum (one cell; for an aggregate over
+# scenarios, one scenario each) the runs are resampled with replacement, and each run drawn has its test
+# episodes resampled with replacement. The statistic is the one the tables print: the mean over runs (and
+# over strata) of each run's rate. Percentile interval, BOOTSTRAP_REPS replicates, a fixed generator seed:
+# the same runs give the same interval every time.
+BOOTSTRAP_REPS = 10_000
+EPISODE_FIELD = {"arrival_rate": ("arrived_all", 100.0), "collision_rate": ("collided", 100.0),
+                 "graph_density": ("graph_density", 1.0)}  # metric -> (per-episode field, scale)
+
+
+def episode_values(run: dict, metric: str) -> Optional[np.ndarray]:
+    """The per-test-episode values whose mean is run[metric] (None for a metric without them)."""
+    if metric not in EPISODE_FIELD or "per_episode" not in run:
+        return None
+    key, scale = EPISODE_FIELD[metric]
+    values = [p[key] for p in run["per_episode"] if p.get(key) is not None]
+    return scale * np.asarray(values, dtype=float) if values else None
+
+
+def stratified_bootstrap_ci(strata: list[list[np.ndarray]], reps: int = BOOTSTRAP_REPS, confidence: float = 0.95,
+                            seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap CI of mean_s mean_r mean_e x[s][r][e] (s strata, r runs, e episodes).
+
+    strata: per stratum, its runs, each an array of per-episode values. Every replicate resamples each
+    stratum's runs with replacement (rliable's StratifiedBootstrap), then, for every run drawn, that
+    run's episodes with replacement. -> (low, high); (nan, nan) when a stratum has no run."""
+    if not strata or any(not runs for runs in strata) or any(len(x) == 0 for runs in strata for x in runs):
+        return float("nan"), float("nan")
+    rng = np.random.default_rng(seed)
+    total = np.zeros(reps)
+    for runs in strata:
+        picks = rng.integers(0, len(runs), size=(reps, len(runs)))        # stage 1: runs, with replacement
+        stratum = np.zeros(reps)
+        for slot in range(len(runs)):
+            for r, x in enumerate(runs):
+                rows = np.flatnonzero(picks[:, slot] == r)
+                if rows.size:                                          # stage 2: that run's episodes
+                    stratum[rows] += x[rng.integers(0, len(x), size=(rows.size, len(x)))].mean(axis=1)
+        total += stratum / len(runs)
+    total /= len(strata)
+    tail = 100 * (1 - confidence) / 2
+    low, high = np.percentile(total, [tail, 100 - tail])
+    return float(low), float(high)
+
+
+def runs_ci(strata_runs: list[list[dict]], metric: str) -> tuple[float, float]:
+    """stratified_bootstrap_ci of a metric over runs grouped in strata ((nan, nan) without per-episode values)."""
+    strata = [[episode_values(r, metric) for r in runs] for runs in strata_runs]
+    if any(v is None for runs in strata for v in runs):
+        return float("nan"), float("nan")
+    return stratified_bootstrap_ci(strata)
+
+
+def stat_cell(runs: list[dict], metric: str, digits: int = 1) -> str:
+    """cell() of runs' metric with its bootstrap 95% CI when the metric has per-episode values."""
+    return cell([r.get(metric) for r in runs], digits, runs_ci([runs], metric) if runs else None)
 
 
 def select(results: list[dict], **want) -> list[dict]:
@@ -491,7 +555,8 @@ def write_table(path_stem: str, title: str, header: list[str], rows: list[list[s
 
 def stat_row(label: dict, runs: list[dict], metric: str) -> dict:
     mean, std, n = aggregate([r.get(metric) for r in runs])  # None (no such metric in an older result): no value
-    return {**label, "metric": metric, "mean": mean, "std": std, "n_seeds": n,
+    low, high = runs_ci([runs], metric) if runs else (float("nan"), float("nan"))
+    return {**label, "metric": metric, "mean": mean, "std": std, "ci95_low": low, "ci95_high": high, "n_seeds": n,
             "seeds": " ".join(str(r["seed"]) for r in runs),
             "trained_episodes": " ".join(str(r["trained_episodes"]) for r in runs)}
 
@@ -598,7 +663,9 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
     results = [r for r in of_version(results, args.env_version)
                if r.get("train_channel", "none") == "none" and r.get("eval_channel", "none") == "none"]
     mode = "greedy (argmax)" if args.greedy else "sampled from the policy"
-    common = f"{args.episodes} test episodes per run, env seeds {train.EVAL_SEED_OFFSET}+i; actions {mode}; mean ± std (sample std) over seeds, n = seeds"
+    common = (f"{args.episodes} test episodes per run, env seeds {train.EVAL_SEED_OFFSET}+i; actions {mode}; mean ± std "
+              "(sample std) over seeds [95% CI: two-stage bootstrap, seeds then test episodes, evaluate.stratified_bootstrap_ci; "
+              "with one seed it covers the test episodes' noise only], n = seeds")
     out = []
 
     # Table I: arrival % per method and scenario (main settings), then the reference rows.
@@ -610,12 +677,24 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
             used += runs
             floor = best_constant(references.get((sc, default_n(sc)), {}))
             beats = beats_floor(runs, floor[1] if floor else None)
-            row.append(cell([r["arrival_rate"] for r in runs]) + (" †" if beats is False else ""))
+            row.append(stat_cell(runs, "arrival_rate") + (" †" if beats is False else ""))
             csv_rows.append({**stat_row({"method": method, "scenario": sc}, runs, "arrival_rate"), "beats_best_constant": beats})
             if not runs:
                 missing.append(f"{method}/{sc}")
             if beats is False:
                 flagged.append(f"{method}/{sc}")
+        # the paper's three scenarios together: mean of the three cells, CI stratified by scenario (rliable)
+        strata = [select(main_config(results, sc), method=method) for sc in PAPER_SCENARIOS]
+        if all(strata):
+            means = [aggregate([r["arrival_rate"] for r in runs])[0] for runs in strata]
+            low, high = runs_ci(strata, "arrival_rate")
+            row.append(f"{np.mean(means):.1f}" + ("" if math.isnan(low) else f" [{low:.1f}, {high:.1f}]"))
+            csv_rows.append({"method": method, "scenario": "mean:" + "+".join(PAPER_SCENARIOS), "metric": "arrival_rate",
+                             "mean": float(np.mean(means)), "std": float("nan"), "ci95_low": low, "ci95_high": high,
+                             "n_seeds": min(len(runs) for runs in strata), "seeds": "", "trained_episodes": "",
+                             "beats_best_constant": None})
+        else:
+            row.append("-")
         rows.append(row)
     for name in reference_names(references):
         row = [REFERENCE_LABEL.get(name, name)]
@@ -624,15 +703,19 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
             row.append("-" if ref is None else f"{ref['arrival_rate']:.1f}")
             if ref is not None:
                 csv_rows.append({**stat_row({"method": name, "scenario": sc}, [ref], "arrival_rate"), "beats_best_constant": None})
+        refs3 = [references.get((sc, default_n(sc)), {}).get(name) for sc in PAPER_SCENARIOS]
+        row.append("-" if None in refs3 else f"{np.mean([r['arrival_rate'] for r in refs3]):.1f}")
         rows.append(row)
     floors = ", ".join(f"{SCENARIO_LABEL[sc]}: {f[0]} {f[1]:.1f}%" for sc in SCENARIO_LABEL
                        if (f := best_constant(references.get((sc, default_n(sc)), {}))))
     out.append(write_table(os.path.join(args.results, "table1_arrival"), f"Table I: test arrival rate (%), scenarios {args.env_version}",
-                           ["Method"] + list(SCENARIO_LABEL.values()), rows, csv_rows,
+                           ["Method"] + list(SCENARIO_LABEL.values()) + ["Mean of the paper's 3"], rows, csv_rows,
                            [common, budget_note(used), "missing runs: " + (", ".join(missing) or "none"),
                             REFERENCE_NOTE, "best constant action per scenario: " + (floors or "not evaluated"),
                             "† = does not beat the best constant action beyond its 95% interval (Wilson, test episodes "
-                            "pooled over seeds): " + (", ".join(flagged) or "none")]))
+                            "pooled over seeds): " + (", ".join(flagged) or "none"),
+                            "Mean of the paper's 3: the mean of a method's Highway, Intersection and Lane Merging cells, "
+                            "its 95% CI the bootstrap stratified by scenario (each scenario's runs resampled on their own)"]))
 
     # Table I per run: what each learned cell is made of, beside the best constant action and the rule.
     out.append(table1_runs(used, references, args, common))
@@ -645,7 +728,7 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
         for method in ("intnet", "ic3net"):
             runs = select(results, scenario="intersection", method=method, n_agents=n, horizon=2, scheduler=True)
             used += runs
-            row.append(cell([r["collision_rate"] for r in runs]))
+            row.append(stat_cell(runs, "collision_rate"))
             csv_rows.append(stat_row({"n_cavs": n, "method": method}, runs, "collision_rate"))
             if not runs:
                 missing.append(f"{method}/n={n}")
@@ -668,8 +751,8 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
         runs = select(results, scenario="intersection", method="intnet", n_agents=default_n("intersection"),
                       horizon=2, scheduler=sched)
         used += runs
-        rows.append([label, cell([r["graph_density"] for r in runs], 2), cell([r.get("payload_bytes") for r in runs], 0),
-                     cell([r.get("fleet_bytes_per_step") for r in runs], 0), cell([r["arrival_rate"] for r in runs])])
+        rows.append([label, stat_cell(runs, "graph_density", 2), cell([r.get("payload_bytes") for r in runs], 0),
+                     cell([r.get("fleet_bytes_per_step") for r in runs], 0), stat_cell(runs, "arrival_rate")])
         for metric in ("graph_density", "payload_bytes", "fleet_bytes_per_step", "arrival_rate"):
             csv_rows.append(stat_row({"setting": label}, runs, metric))
         if not runs:
@@ -689,7 +772,7 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
     for h in FIG8_HORIZONS:
         runs = select(results, scenario="merge", method="intnet", n_agents=default_n("merge"), horizon=h, scheduler=True)
         used += runs
-        rows.append([str(h), cell([r["arrival_rate"] for r in runs])])
+        rows.append([str(h), stat_cell(runs, "arrival_rate")])
         csv_rows.append(stat_row({"horizon": h}, runs, "arrival_rate"))
         if not runs:
             missing.append(f"H={h}")

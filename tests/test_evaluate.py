@@ -144,6 +144,42 @@ def test_cells_are_mean_and_sample_std_over_seeds():
     assert evaluate.cell([0.4, None], digits=2) == "0.40 (n=1)"  # No-Comm has no density
 
 
+def test_bootstrap_ci_resamples_seeds_then_episodes_within_strata():
+    """evaluate.stratified_bootstrap_ci: stage 1 (runs) widens the interval when seeds disagree, stage 2
+    (episodes) gives one run an interval close to Wilson's, strata never mix, and it is repeatable."""
+    ci = evaluate.stratified_bootstrap_ci
+    rate = lambda k: 100.0 * (np.arange(100) < k)  # noqa: E731  a run with k of 100 test episodes arrived
+    assert ci([[rate(100)] * 3]) == (100.0, 100.0)
+    low, high = ci([[rate(90)]])                               # one run: the test episodes' noise only
+    wilson = evaluate.wilson_interval(90, 100)
+    assert abs(low - wilson[0]) < 2.5 and abs(high - wilson[1]) < 2.5
+    agree = ci([[rate(50)] * 3])
+    disagree = ci([[rate(0), rate(50), rate(100)]])            # same mean, seeds far apart
+    assert disagree[1] - disagree[0] > 3 * (agree[1] - agree[0])
+    assert disagree[0] <= 1.0 and disagree[1] >= 99.0          # all three seeds can be drawn alike (p = 1/27)
+    # strata are resampled on their own: a stratum of 0s and one of 100s always average to 50
+    assert ci([[rate(0)] * 3, [rate(100)] * 3]) == (50.0, 50.0)
+    assert ci([[rate(90), rate(70)]]) == ci([[rate(90), rate(70)]])
+    assert all(np.isnan(ci([[rate(90)], []])))                 # a stratum without runs: no interval
+
+
+def test_table1_cells_and_csv_carry_the_ci_and_the_mean_over_the_paper_scenarios(tmp_path):
+    results = [fake_result(sc, "intnet", s, a) for sc, rates in (("highway", (90.0, 70.0)), ("intersection", (60.0, 60.0)),
+                                                                  ("merge", (30.0, 50.0))) for s, a in enumerate(rates)]
+    evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)))
+    with open(tmp_path / "table1_arrival.csv") as fh:
+        rows = {r["scenario"]: r for r in csv.DictReader(fh) if r["method"] == "intnet"}
+    hw = rows["highway"]
+    assert (float(hw["ci95_low"]), float(hw["ci95_high"])) == evaluate.stratified_bootstrap_ci([[
+        100.0 * (np.arange(100) < 90), 100.0 * (np.arange(100) < 70)]])
+    assert float(hw["ci95_low"]) < 80.0 < float(hw["ci95_high"])
+    mean3 = rows["mean:highway+intersection+merge"]
+    assert float(mean3["mean"]) == 60.0 and float(mean3["ci95_low"]) < 60.0 < float(mean3["ci95_high"])
+    assert rows["highway-far"]["ci95_low"] == "nan"           # no runs, no interval
+    intnet = next(line for line in (tmp_path / "table1_arrival.md").read_text().splitlines() if line.startswith("| IntNet"))
+    assert intnet.split("|")[6].strip() == f"60.0 [{float(mean3['ci95_low']):.1f}, {float(mean3['ci95_high']):.1f}]"
+
+
 def fake_result(scenario, method, seed, arrival, n_agents=None, horizon=2, scheduler=True, density=0.5):
     return {"run": f"{scenario}__{method}__{seed}", "scenario": scenario, "method": method, "seed": seed,
             "n_agents": n_agents or evaluate.default_n(scenario), "horizon": horizon, "scheduler": scheduler,
@@ -168,8 +204,8 @@ def test_learned_cell_that_does_not_beat_the_best_constant_is_flagged(tmp_path):
     evaluate.make_tables(results, args, refs)
     table1 = (tmp_path / "table1_arrival.md").read_text()
     row = lambda label: next(line for line in table1.splitlines() if line.startswith(f"| {label}"))  # noqa: E731
-    assert row("No Comm").split("|")[2].strip() == "92.0 (n=1) †"
-    assert "†" not in row("IntNet") and "100.0 (n=1)" in row("IntNet")
+    assert row("No Comm").split("|")[2].strip() == "92.0 [86.0, 97.0] (n=1) †"  # one seed: the episodes' CI only
+    assert "†" not in row("IntNet") and "100.0 [100.0, 100.0] (n=1)" in row("IntNet")
     assert row("MAGIC").split("|")[2].strip() == "-"  # a v1 run is not a v2 cell
     assert "| *always SLOWER* | 92.0 |" in table1 and "| *rule (privileged)* | 99.0 |" in table1
     assert "Highway: constant:SLOWER 92.0%" in table1 and "nocomm/highway" in table1
@@ -227,9 +263,9 @@ def test_tables_are_built_from_whatever_runs_exist(tmp_path):
     assert float(cell["mean"]) == 85.0 and np.isclose(float(cell["std"]), np.std([90, 80], ddof=1))
     assert cell["n_seeds"] == "2"  # the H = 4 run is not a main-setting run
     fig8 = (tmp_path / "fig8_horizon.md").read_text()
-    assert "| 2 | 85.0 ± 7.1 (n=2) |" in fig8 and "| 4 | 50.0 (n=1) |" in fig8 and "H=6" in fig8
+    assert "| 2 | 85.0 ± 7.1 [76.5, 92.5] (n=2) |" in fig8 and "| 4 | 50.0 [40.0, 60.0] (n=1) |" in fig8 and "H=6" in fig8
     table3 = (tmp_path / "table3_scheduler.md").read_text()
-    assert "| No Scheduler | 1.00 (n=1) | 3152 (n=1) | 1000 (n=1) | 70.0 (n=1) |" in table3  # density, bytes, success
+    assert "| No Scheduler | 1.00 (n=1) | 3152 (n=1) | 1000 (n=1) | 70.0 [61.0, 78.0] (n=1) |" in table3  # density, bytes, success
     assert "missing runs: Scheduler" in table3
     table2 = (tmp_path / "table2_scalability.md").read_text()
     assert "| 8 | - | 40.0 (n=1) |" in table2
