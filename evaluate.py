@@ -16,6 +16,7 @@ What it does, top to bottom:
        table2_scalability.{md,csv} Table II: collision % of IntNet and IC3Net, 2..10 CAVs
        table3_scheduler.{md,csv}  Table III: graph density and success, with/without scheduler
        fig8_horizon.{md,csv}      Fig. 8: success vs prediction horizon H (lane merging)
+       paper_comparison.{md,csv}  every cell beside the paper's number, and the paper's claims checked
        runs.{csv,md}              every evaluated run with its metrics, training settings and budget
      Runs trained under a V2V channel (channel.py) are listed in runs.csv only; the tables hold
      runs trained on the paper's lossless links. --channel-loss/--channel-delay evaluate every run
@@ -780,6 +781,8 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
                            ["H", "Success rate (%)"], rows, csv_rows,
                            [common, budget_note(used), "missing runs: " + (", ".join(missing) or "none")]))
 
+    out.append(paper_comparison(results, references, args))
+
     # Every run, for reference.
     with open(os.path.join(args.results, "runs.csv"), "w", newline="") as fh:
         fields = ["run", "env_version", "scenario", "method", "seed", "n_agents", "horizon", "scheduler", "train_channel",
@@ -815,6 +818,199 @@ def runs_table(results: list[dict], args: Args) -> str:
            "run's config.json (train.py's flags), updates its progress.csv", ""]
     with open(os.path.join(args.results, "runs.md"), "w") as fh:
         fh.write("\n".join(md))
+    return "\n".join(md)
+
+
+# ----------------------------------------------------------------------------------------------
+# 3b. Side by side with the paper: its reported numbers, ours, the difference, and its claims
+# ----------------------------------------------------------------------------------------------
+# The paper's numbers as printed (mean ± std over its three seeds, 100 test episodes); Fig. 8 has no
+# printed numbers, only its claim (H = 2 best). They are targets to compare with, never used to compute ours.
+PAPER_TABLE1 = {  # arrival %, Table I
+    "nocomm": {"highway": (62.6, 3.6), "intersection": (65.3, 8.4), "merge": (10.3, 6.4)},
+    "ic3net": {"highway": (59.5, 6.1), "intersection": (70.7, 6.3), "merge": (10.5, 8.3)},
+    "commnet": {"highway": (64.1, 8.4), "intersection": (41.0, 8.2), "merge": (26.3, 7.6)},
+    "magic": {"highway": (77.6, 8.1), "intersection": (75.4, 6.7), "merge": (66.1, 10.1)},
+    "intnet": {"highway": (97.1, 2.6), "intersection": (89.7, 5.9), "merge": (93.2, 9.9)},
+}
+PAPER_TABLE2 = {  # collision %, Table II (intersection)
+    2: {"intnet": (0.0, 0.12), "ic3net": (0.0, 0.05)}, 4: {"intnet": (1.1, 1.5), "ic3net": (2.2, 1.8)},
+    6: {"intnet": (1.7, 1.6), "ic3net": (8.6, 3.5)}, 8: {"intnet": (3.5, 4.5), "ic3net": (12.3, 5.12)},
+    10: {"intnet": (5.2, 5.1), "ic3net": (15.4, 7.4)},
+}
+PAPER_TABLE3 = {  # Table III (IntNet, intersection): graph density, success %
+    False: {"graph_density": (1.0, 0.0), "arrival_rate": (86.3, 5.1)},
+    True: {"graph_density": (0.41, 0.4), "arrival_rate": (88.2, 5.8)},
+}
+
+
+def measured(runs: list[dict], metric: str, digits: int = 1) -> dict:
+    """Our cell: mean, std, CI, n, budgets, and its text as the tables print it."""
+    mean, std, n = aggregate([r.get(metric) for r in runs])
+    low, high = runs_ci([runs], metric) if runs else (float("nan"), float("nan"))
+    budgets = sorted({r["trained_episodes"] for r in runs})
+    budget = "-" if not budgets else (f"{budgets[0] / 1000:.0f}k" if budgets[0] == budgets[-1] or len(budgets) == 1
+                                      else f"{budgets[0] / 1000:.0f}k-{budgets[-1] / 1000:.0f}k")
+    return {"mean": mean, "std": std, "low": low, "high": high, "n": n, "budget": budget,
+            "text": stat_cell(runs, metric, digits)}
+
+
+def paper_text(value: tuple, digits: int = 1) -> str:
+    return f"{value[0]:.{digits}f} ± {value[1]:.{digits}f}"
+
+
+def difference(ours: dict, paper: tuple, digits: int = 1) -> str:
+    return "-" if ours["n"] == 0 else f"{ours['mean'] - paper[0]:+.{digits}f}"
+
+
+def verdict(ok: Optional[bool], complete: bool, n_min: int) -> str:
+    """supported / not supported / not measured; provisional below three seeds or with missing cells."""
+    if ok is None:
+        return "**not measured**"
+    text = "**supported**" if ok else "**not supported**"
+    caveats = [f"{n_min} seed{'s' if n_min != 1 else ''}"] if n_min < 3 else []
+    caveats += [] if complete else ["some cells missing"]
+    return text + (f" (provisional: {', '.join(caveats)})" if caveats else "")
+
+
+def paper_comparison(results: list[dict], references: dict, args: Args) -> str:
+    """paper_comparison.{md,csv}: every cell of Tables I-III beside the paper's (ours as mean ± std
+    [95% CI] (n = seeds), our budget, the paper's value, ours minus the paper's), Fig. 8 by H, the
+    reference rows, and each of the paper's claims checked by a rule fixed here (written beside it)."""
+    md, csv_rows = [f"## Side by side with the paper (scenarios {args.env_version})", ""], []
+
+    def add_csv(table, key, metric, ours, paper):
+        csv_rows.append({"table": table, "cell": key, "metric": metric, "ours_mean": ours["mean"], "ours_std": ours["std"],
+                         "ours_ci95_low": ours["low"], "ours_ci95_high": ours["high"], "ours_n_seeds": ours["n"],
+                         "ours_budget": ours["budget"], "paper_mean": None if paper is None else paper[0],
+                         "paper_std": None if paper is None else paper[1],
+                         "difference": None if paper is None or ours["n"] == 0 else ours["mean"] - paper[0]})
+
+    # Table I
+    cells = {(m, sc): measured(select(main_config(results, sc), method=m), "arrival_rate")
+             for m in METHOD_ORDER for sc in PAPER_SCENARIOS}
+    md += ["### Table I: test arrival rate (%)", "",
+           "| Scenario | Method | Ours: mean ± std [95% CI] (n = seeds) | Our budget | Paper | Ours − paper |",
+           "|---|---|---|---|---|---|"]
+    for sc in PAPER_SCENARIOS:
+        for m in METHOD_ORDER:
+            ours, paper = cells[(m, sc)], PAPER_TABLE1[m][sc]
+            md.append(f"| {SCENARIO_LABEL[sc]} | {METHOD_LABEL[m]} | {ours['text']} | {ours['budget']} | "
+                      f"{paper_text(paper)} | {difference(ours, paper)} |")
+            add_csv("I", f"{m}/{sc}", "arrival_rate", ours, paper)
+        refs = references.get((sc, default_n(sc)), {})
+        floor = best_constant(refs)
+        for name in ([floor[0]] if floor else []) + (["rule"] if "rule" in refs else []):
+            md.append(f"| {SCENARIO_LABEL[sc]} | {REFERENCE_LABEL[name]} | {refs[name]['arrival_rate']:.1f} | - | - | - |")
+    md.append("")
+
+    # Table II
+    t2 = {(m, n): measured(select(results, scenario="intersection", method=m, n_agents=n, horizon=2, scheduler=True),
+                           "collision_rate") for n in TABLE2_CAVS for m in ("intnet", "ic3net")}
+    md += ["### Table II: test collision rate (%) vs CAV count (intersection)", "",
+           "| CAVs | Method | Ours: mean ± std [95% CI] (n) | Our budget | Paper | Ours − paper |", "|---|---|---|---|---|---|"]
+    for n in TABLE2_CAVS:
+        for m in ("intnet", "ic3net"):
+            ours, paper = t2[(m, n)], PAPER_TABLE2[n][m]
+            md.append(f"| {n} | {METHOD_LABEL[m]} | {ours['text']} | {ours['budget']} | {paper_text(paper, 2 if n == 2 else 1)} | "
+                      f"{difference(ours, paper)} |")
+            add_csv("II", f"{m}/n={n}", "collision_rate", ours, paper)
+    md.append("")
+
+    # Table III
+    t3 = {sched: {metric: measured(select(results, scenario="intersection", method="intnet", horizon=2, scheduler=sched,
+                                          n_agents=default_n("intersection")), metric, digits)
+                  for metric, digits in (("graph_density", 2), ("arrival_rate", 1))} for sched in (False, True)}
+    md += ["### Table III: the scheduler (IntNet, intersection)", "",
+           "| Setting | Metric | Ours: mean ± std [95% CI] (n) | Our budget | Paper | Ours − paper |", "|---|---|---|---|---|---|"]
+    for sched, label in ((False, "No Scheduler"), (True, "Scheduler")):
+        for metric, digits in (("graph_density", 2), ("arrival_rate", 1)):
+            ours, paper = t3[sched][metric], PAPER_TABLE3[sched][metric]
+            md.append(f"| {label} | {'graph density' if metric == 'graph_density' else 'success %'} | {ours['text']} | "
+                      f"{ours['budget']} | {paper_text(paper, digits)} | {difference(ours, paper, digits)} |")
+            add_csv("III", f"{'scheduler' if sched else 'no scheduler'}", metric, ours, paper)
+    md.append("")
+
+    # Fig. 8
+    f8 = {h: measured(select(results, scenario="merge", method="intnet", n_agents=default_n("merge"), horizon=h,
+                             scheduler=True), "arrival_rate") for h in FIG8_HORIZONS}
+    md += ["### Fig. 8: success (%) vs horizon H (IntNet, lane merging; the paper prints no numbers)", "",
+           "| H | Ours: mean ± std [95% CI] (n) | Our budget |", "|---|---|---|"]
+    md += [f"| {h} | {f8[h]['text']} | {f8[h]['budget']} |" for h in FIG8_HORIZONS]
+    for h in FIG8_HORIZONS:
+        add_csv("Fig8", f"H={h}", "arrival_rate", f8[h], None)
+    md.append("")
+
+    # The claims, each with its rule
+    md += ["### The paper's claims, checked", "", "| Claim | Rule applied to our cells | Our numbers | Verdict |",
+           "|---|---|---|---|"]
+    # 1. IntNet best on all three scenarios
+    have = [sc for sc in PAPER_SCENARIOS if all(cells[(m, sc)]["n"] for m in METHOD_ORDER)]
+    lines, ok = [], (None if not have else True)
+    for sc in have:
+        rival = max((m for m in METHOD_ORDER if m != "intnet"), key=lambda m: cells[(m, sc)]["mean"])
+        ours, best = cells[("intnet", sc)], cells[(rival, sc)]
+        ok = ok and ours["mean"] > best["mean"]
+        overlap = not (ours["low"] > best["high"] or ours["high"] < best["low"])
+        lines.append(f"{SCENARIO_LABEL[sc]}: IntNet {ours['mean']:.1f} vs {METHOD_LABEL[rival]} {best['mean']:.1f}"
+                     + (" (CIs overlap)" if overlap else ""))
+    n_min = min((c["n"] for c in cells.values()), default=0)
+    md.append("| IntNet has the highest arrival rate in all three scenarios (Table I) | IntNet's mean above every "
+              "baseline's in each scenario | " + ("; ".join(lines) or "-") + f" | {verdict(ok, len(have) == 3, n_min)} |")
+    # 2. merge hardest for the baselines
+    baselines = [m for m in METHOD_ORDER if m != "intnet" and all(cells[(m, sc)]["n"] for sc in PAPER_SCENARIOS)]
+    lowest = {m: min(PAPER_SCENARIOS, key=lambda sc: cells[(m, sc)]["mean"]) for m in baselines}
+    ok = None if not baselines else all(v == "merge" for v in lowest.values())
+    md.append("| Lane merging is the hardest scenario for the baselines (§IV-A) | merge is each baseline's lowest arrival "
+              "of the three | " + ("; ".join(f"{METHOD_LABEL[m]}: lowest on {SCENARIO_LABEL[v]}" for m, v in lowest.items())
+                                   or "-") + f" | {verdict(ok, len(baselines) == 4, n_min)} |")
+    # 3. collisions grow more slowly with CAV count for IntNet
+    ns = [n for n in TABLE2_CAVS if t2[("intnet", n)]["n"] and t2[("ic3net", n)]["n"]]
+    if len(ns) >= 2:
+        slope = {m: float(np.polyfit(ns, [t2[(m, n)]["mean"] for n in ns], 1)[0]) for m in ("intnet", "ic3net")}
+        ok = slope["intnet"] < slope["ic3net"] and t2[("intnet", ns[-1])]["mean"] < t2[("ic3net", ns[-1])]["mean"]
+        text = (f"slope IntNet {slope['intnet']:+.2f} vs IC3Net {slope['ic3net']:+.2f} points per CAV (n = {ns[0]}..{ns[-1]}); "
+                f"at {ns[-1]} CAVs {t2[('intnet', ns[-1])]['mean']:.1f} vs {t2[('ic3net', ns[-1])]['mean']:.1f}")
+    else:
+        ok, text = None, "-"
+    md.append("| IntNet's collision rate grows more slowly with the CAV count than IC3Net's (Table II) | least-squares "
+              "slope of the mean collision % over the CAV counts, IntNet's below IC3Net's, and lower at the largest "
+              f"count | {text} | {verdict(ok, len(ns) == len(TABLE2_CAVS), min((c['n'] for c in t2.values()), default=0))} |")
+    # 4. scheduler halves density at no loss of success
+    on, off = t3[True], t3[False]
+    if on["graph_density"]["n"] and off["graph_density"]["n"]:
+        ratio = on["graph_density"]["mean"] / off["graph_density"]["mean"]
+        ok = ratio <= 0.5 and on["arrival_rate"]["high"] >= off["arrival_rate"]["mean"]
+        text = (f"density {on['graph_density']['mean']:.2f} vs {off['graph_density']['mean']:.2f} (ratio {ratio:.2f}); "
+                f"success {on['arrival_rate']['mean']:.1f} [{on['arrival_rate']['low']:.1f}, {on['arrival_rate']['high']:.1f}] "
+                f"vs {off['arrival_rate']['mean']:.1f}")
+    else:
+        ok, text = None, "-"
+    md.append("| The scheduler halves graph density at no loss of success (Table III) | density with the scheduler at most "
+              "half of without, and the no-scheduler success inside or below the scheduler's 95% CI | "
+              f"{text} | {verdict(ok, True, min(on['arrival_rate']['n'], off['arrival_rate']['n']))} |")
+    # 5. H = 2 best
+    hs = [h for h in FIG8_HORIZONS if f8[h]["n"]]
+    if 2 in hs and len(hs) > 1:
+        best_h = max(hs, key=lambda h: f8[h]["mean"])
+        ok = best_h == 2
+        text = ", ".join(f"H={h}: {f8[h]['mean']:.1f}" for h in hs)
+    else:
+        ok, text = None, "-"
+    md.append("| H = 2 is the best prediction horizon (Fig. 8) | H = 2 has the highest mean success of H = 1..6 | "
+              f"{text} | {verdict(ok, len(hs) == len(FIG8_HORIZONS), min((f8[h]['n'] for h in hs), default=0))} |")
+    md += ["", "- ours: " + f"{args.episodes} test episodes per run (env seeds {train.EVAL_SEED_OFFSET}+i), mean ± std "
+           "(sample std) over seeds, [95% CI] the two-stage bootstrap of evaluate.stratified_bootstrap_ci; the paper: "
+           "mean ± std over its three seeds as printed", "- our budget: training episodes of the runs in the cell; the "
+           "paper trains 100k (IntNet) to about 200k (baselines) episodes", "- a verdict is provisional while a cell "
+           "has fewer than three seeds or cells are missing; the rules were fixed before the runs and are not tuned", ""]
+    path = os.path.join(args.results, "paper_comparison")
+    with open(path + ".md", "w") as fh:
+        fh.write("\n".join(md))
+    with open(path + ".csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, list(csv_rows[0]))
+        writer.writeheader()
+        writer.writerows(csv_rows)
     return "\n".join(md)
 
 

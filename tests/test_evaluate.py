@@ -281,3 +281,47 @@ def test_fig7_moments_entering_and_leaving():
             comm[t, i, j] = True
     episode = {"comm_mask": comm, "adjacency": np.zeros((6, 2, 3, 3), dtype=bool)}
     assert evaluate.communication_moments(episode) == (1, 4)
+
+
+def test_paper_comparison_puts_each_cell_beside_the_paper_and_checks_the_claims(tmp_path):
+    """paper_comparison.md: ours, the paper's value and the difference per cell; each claim's verdict
+    follows its rule (IntNet best, merge hardest, slower collision growth, halved density, H = 2)."""
+    arrivals = {"nocomm": (60, 60, 10), "ic3net": (55, 70, 20), "commnet": (50, 40, 30), "magic": (70, 75, 60),
+                "intnet": (95, 90, 92)}
+    results = [fake_result(sc, m, s, a) for m, rates in arrivals.items() for sc, a in zip(evaluate.PAPER_SCENARIOS, rates)
+               for s in (0, 1, 2)]
+    for n, (ours, theirs) in {2: (0, 0), 4: (2, 3), 6: (3, 9), 8: (4, 12), 10: (5, 16)}.items():
+        results += [{**fake_result("intersection", m, s, 100.0 - c, n_agents=n), "collision_rate": c}
+                    for m, c in (("intnet", ours), ("ic3net", theirs)) for s in (0, 1, 2) if n != 4]  # 4: Table I's runs
+    at4 = {("intnet", 4): {"collision_rate": 2.0, "graph_density": 0.4}, ("ic3net", 4): {"collision_rate": 3.0}}
+    results = [{**r, **at4.get((r["method"], r["n_agents"]), {})} if r["scenario"] == "intersection" else r for r in results]
+    results += [fake_result("intersection", "intnet", s, 88.0, scheduler=False, density=1.0) for s in (0, 1, 2)]
+    results += [fake_result("merge", "intnet", s, 80.0, horizon=h) for h in (1, 3, 4, 5, 6) for s in (0, 1, 2)]
+    evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)))
+    text = (tmp_path / "paper_comparison.md").read_text()
+    row = next(line for line in text.splitlines() if line.startswith("| Highway | IntNet (Ours) |"))
+    assert row.startswith("| Highway | IntNet (Ours) | 95.0 ± 0.0 [") and row.endswith("(n=3) | 1k | 97.1 ± 2.6 | -2.1 |")
+    assert "Intersection: IntNet 90.0 vs MAGIC 75.0;" in text
+    assert "| 10 | IC3Net | 16.0 ± 0.0 (n=3) | 1k | 15.4 ± 7.4 | +0.6 |" in text  # no per-episode collisions: no CI
+    claims = [line for line in text.splitlines() if line.startswith("| ") and "**" in line]
+    assert len(claims) == 5 and all(line.endswith("| **supported** |") for line in claims), "\n".join(claims)
+    # a baseline above IntNet on the merge (MAGIC's lowest no longer the merge), and the scheduler at 0.6 of the
+    # full graph's density: three claims fail
+    results = [{**r, "arrival_rate": 99.0} if r["method"] == "magic" and r["scenario"] == "merge" else r for r in results]
+    results = [{**r, "graph_density": 0.6} if r["method"] == "intnet" and r["scenario"] == "intersection" and r["scheduler"]
+               else r for r in results]
+    evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)))
+    claims = [line for line in (tmp_path / "paper_comparison.md").read_text().splitlines() if "**" in line]
+    assert [line.endswith("| **not supported** |") for line in claims] == [True, True, False, True, False]
+    with open(tmp_path / "paper_comparison.csv") as fh:
+        row = next(r for r in csv.DictReader(fh) if r["cell"] == "magic/merge")
+    assert float(row["difference"]) == pytest.approx(99.0 - 66.1) and row["ours_n_seeds"] == "3"
+
+
+def test_paper_comparison_verdicts_are_provisional_or_missing_without_three_seeds(tmp_path):
+    results = [fake_result(sc, m, 0, 90.0 if m == "intnet" else 50.0) for m in evaluate.METHOD_ORDER
+               for sc in evaluate.PAPER_SCENARIOS]
+    evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)))
+    claims = [line for line in (tmp_path / "paper_comparison.md").read_text().splitlines() if "**" in line]
+    assert claims[0].endswith("| **supported** (provisional: 1 seed) |")
+    assert all(line.endswith("| **not measured** |") for line in claims[2:])
