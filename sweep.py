@@ -31,7 +31,10 @@ Stopping: Ctrl-C (or killing sweep.py) stops its runs. Without Ray each run gets
 writes its checkpoint; on Ray a run may be killed with its worker and then continues from its last
 periodic checkpoint (every 500 episodes by default), losing at most those episodes.
 
-Then `python evaluate.py --runs <out>` fills the tables from the run folders.
+Then `python evaluate.py --runs <out>` fills the tables from the run folders. `--collect DIR` (run
+nothing) copies every finished run's small files (config.json, progress.csv, the final checkpoint.pt
+and commands.txt: the train.py commands the sweep ran, from its log) into DIR/<run>/, the folder
+set this repository commits (results/runs); TensorBoard events and progress bars stay behind.
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ import argparse
 import fnmatch
 import os
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -115,6 +119,32 @@ def command(run: Run, out: str, episodes: int) -> tuple[list[str], str]:
     what = "restart (no checkpoint yet)" if os.path.exists(run_dir) else "start"
     return ([sys.executable, "train.py", *run.flags, "--episodes", str(episodes), "--out", out,
              "--learner-threads", "1"], f"{what} -> {episodes:,} episodes")
+
+
+COLLECTED = ("config.json", "progress.csv", "checkpoint.pt")
+
+
+def collect(run: Run, out: str, dest: str, episodes: int) -> str:
+    """Copy a finished run's small files from out/<run> to dest/<run> (what it did, as one line).
+    commands.txt gets the "$ train.py ..." lines of the sweep's log, the exact commands that trained it."""
+    src, dst = os.path.join(out, run.name), os.path.join(dest, run.name)
+    done = episodes_done(src)
+    if done < episodes:
+        return f"not finished ({done:,} of {episodes:,} episodes): not collected"
+    os.makedirs(dst, exist_ok=True)
+    for name in COLLECTED:
+        shutil.copy2(os.path.join(src, name), os.path.join(dst, name))
+    log = os.path.join(out, run.name + ".log")
+    commands = []
+    if os.path.exists(log):
+        with open(log, errors="replace") as fh:
+            commands = [line.split("$ ", 1)[1].strip() for line in fh if line.startswith("$ ")]
+    started_here = bool(commands) and "--resume" not in commands[0]
+    with open(os.path.join(dst, "commands.txt"), "w") as fh:
+        if not started_here:  # started by hand before the sweep: its settings are the args in config.json
+            fh.write("# started outside sweep.py (its flags are the args in config.json); continued with:\n")
+        fh.write("".join(c.replace(sys.executable, "python").replace(HERE + os.sep, "") + "\n" for c in commands))
+    return f"collected ({done:,} episodes, {len(commands)} command(s)) -> {dst}"
 
 
 def _child_signals() -> None:
@@ -202,6 +232,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--only", default="",
                         help="comma-separated globs on run folder names: run only the matching runs, in the table's "
                              "order (e.g. 'intersection__*,merge__*' or '*__intnet__*'); default: every run")
+    parser.add_argument("--collect", default=None, metavar="DIR",
+                        help="run nothing: copy each finished run's config.json, progress.csv, checkpoint.pt and "
+                             "commands.txt into DIR/<run> (e.g. results/runs, the folders this repository commits)")
     parser.add_argument("--train-flags", default="",
                         help="extra train.py flags for runs that start, one string (write a single flag as "
                              "--train-flags=--table-v; several: --train-flags '--backend highway-env --table-v')")
@@ -247,6 +280,10 @@ def main(argv=None) -> int:
             parser.error(f"--only {args.only!r} matches none of the {len(runs)} run folders of {args.table} "
                          f"(names look like {runs[0].name}; see --dry-run without --only)")
         runs = matching
+    if args.collect:
+        for run in runs:
+            print(f"{run.name:34s} {collect(run, args.out, os.path.abspath(args.collect), args.episodes)}")
+        return 0
     os.makedirs(args.out, exist_ok=True)
     todo = []
     for run in runs:

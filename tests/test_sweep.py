@@ -79,6 +79,19 @@ def test_sweep_starts_skips_and_resumes_runs(tmp_path):
     more = sweep_cmd("table3", "--seeds", "0", "--episodes", str(budget), "--out", str(out), "--no-ray")
     assert more.returncode == 0, more.stdout + more.stderr
     assert all(sweep.episodes_done(str(out / n)) >= budget for n in done)
+    # --collect: the finished runs' small files and the exact commands, nothing else; unfinished runs stay out
+    dest = tmp_path / "collected"
+    got = sweep_cmd("table3", "--seeds", "0", "--episodes", str(budget), "--out", str(out), "--collect", str(dest))
+    assert got.returncode == 0 and got.stdout.count("collected (") == 2, got.stdout + got.stderr
+    run = dest / "intersection__intnet-nosched__0"
+    assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt", "commands.txt", "config.json", "progress.csv"]
+    commands = (run / "commands.txt").read_text().splitlines()
+    assert commands[0].startswith("python train.py --scenario intersection --method intnet --no-scheduler --seed 0 ")
+    assert commands[1] == f"python train.py --resume {out / run.name} --episodes {budget}" and len(commands) == 2
+    assert sweep.episodes_done(str(run)) == sweep.episodes_done(str(out / run.name))
+    later = sweep_cmd("table3", "--seeds", "0", "--episodes", str(budget + 10**6), "--out", str(out), "--collect",
+                      str(tmp_path / "none"))
+    assert later.stdout.count("not finished") == 2 and not (tmp_path / "none").exists()
 
 
 def test_only_keeps_the_matching_runs_in_table_order(tmp_path):
