@@ -204,7 +204,7 @@ def find_runs(roots: str, only: Optional[str] = None) -> list[dict]:
     return runs
 
 
-TRAINING_FIELDS = ("lr", "batch_size", "streams", "advantage_norm", "entropy_coeff", "value_coeff", "gamma", "reward")
+TRAINING_FIELDS = ("lr", "lr_schedule", "batch_size", "streams", "advantage_norm", "entropy_coeff", "value_coeff", "gamma", "reward")
 """The learner settings listed beside each run in runs.csv / runs.md (train.Args fields)."""
 
 
@@ -805,13 +805,14 @@ def runs_table(results: list[dict], args: Args) -> str:
         v = r.get(key)
         return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, fmt)
 
-    rows = [[r["run"], value(r, "lr", "g"), value(r, "batch_size", "d"), value(r, "streams", "d"),
+    rows = [[r["run"], value(r, "lr", "g") + ("" if r.get("lr_schedule", "constant") == "constant" else f" {r['lr_schedule']}"),
+             value(r, "batch_size", "d"), value(r, "streams", "d"),
              {True: "yes", False: "no"}.get(r.get("advantage_norm"), "-"), value(r, "entropy_coeff", "g"),
              value(r, "value_coeff", "g"), value(r, "gamma", "g"), r.get("reward") or "-",
              value(r, "trained_episodes", ","), value(r, "updates", ","), value(r, "arrival_rate", ".0f"),
              value(r, "collision_rate", ".0f"), value(r, "entropy", ".2f"), value(r, "explained_variance", ".2f"),
              " / ".join(value(r, f, ".2f") for f in train.ACTION_SHARE_FIELDS)] for r in results]
-    md = ["## Every evaluated run", "", "| run | lr | batch / stream | streams | adv. norm | entropy coeff | value coeff | "
+    md = ["## Every evaluated run", "", "| run | lr (schedule) | batch / stream | streams | adv. norm | entropy coeff | value coeff | "
           "gamma | reward | episodes | updates | test arrival % | collision % | entropy | explained variance | "
           "L / I / R / F / S |", "|" + "---|" * 16] + ["| " + " | ".join(row) + " |" for row in rows]
     md += ["", f"- {args.episodes} test episodes per run, env seeds {train.EVAL_SEED_OFFSET}+i; the settings are the "

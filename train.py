@@ -72,6 +72,7 @@ SCENARIO_NAMES = ("highway", "intersection", "merge", "highway-far")  # env.SCEN
 HORIZONS = range(1, 7)  # Fig. 8 explores H = 1..6
 OPTIMIZERS = ("rmsprop", "adam")
 REWARDS = ("method", "team", "individual")
+LR_SCHEDULES = ("constant", "linear")
 CHANNEL_MODELS = ("independent", "gilbert")  # channel.CHANNEL_MODELS (not imported here: keeps --help light)
 ENV_VERSIONS = ("v2", "v1")  # env.VERSIONS (not imported here: env.py pulls in highway-env)
 EVAL_SEED_OFFSET = 10**9
@@ -112,7 +113,7 @@ class Args:
     n_agents: Optional[int] = None
     """number of CAVs (default: the scenario's, Table IV; Table II uses 2..10 in the intersection)"""
     out: str = "runs"
-    """parent folder of the run folder <out>/<scenario>__<method>[-n<N>][-H<h>][-nosched][-r<reward>][-tablev]__<seed>/ (suffixes only
+    """parent folder of the run folder <out>/<scenario>__<method>[-n<N>][-H<h>][-nosched][-r<reward>][-tablev][-lrlinear]__<seed>/ (suffixes only
     for non-default settings)"""
     resume: Optional[str] = None
     """run folder (or its checkpoint.pt) to continue exactly; --episodes may raise the budget"""
@@ -121,6 +122,10 @@ class Args:
     (16 streams x 25 = 400 per update; Table V's 200, per IC3Net/MAGIC process, with --table-v)"""
     lr: float = 1e-3
     """learning rate (Table V: 0.0001, with --table-v)"""
+    lr_schedule: str = "constant"
+    """constant (Table V) | linear: the learning rate falls linearly from --lr at episode 0 to 0 at --episodes
+    (set before each update from the episodes trained so far; a --resume with a larger --episodes stretches
+    what is left of it). Not in the paper; a non-constant schedule gets a -lr<schedule> run name suffix"""
     optimizer: str = "rmsprop"
     """rmsprop (MAGIC's: alpha 0.97, eps 1e-6) | adam"""
     gamma: float = 0.9
@@ -214,7 +219,7 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__.split("\n")[0],
         epilog=f"Training episode k uses the env seed drawn from SeedSequence([seed, k]) (env seeds "
         f"< 10**9); evaluate.py uses env seeds >= {EVAL_SEED_OFFSET}, so the two never overlap.",
-        choices={"scenario": SCENARIO_NAMES, "method": tuple(METHODS), "horizon": tuple(HORIZONS), "optimizer": OPTIMIZERS, "reward": REWARDS,
+        choices={"scenario": SCENARIO_NAMES, "method": tuple(METHODS), "horizon": tuple(HORIZONS), "optimizer": OPTIMIZERS, "reward": REWARDS, "lr_schedule": LR_SCHEDULES,
                  "env_version": ENV_VERSIONS, "channel_model": CHANNEL_MODELS, "backend": BACKENDS},
     )
 
@@ -671,6 +676,13 @@ def compute_losses(rollout: dict, reward_type: str, args: Args) -> dict:
     return losses
 
 
+def scheduled_lr(args: Args, episodes_done: int) -> float:
+    """The learning rate of the update that starts after `episodes_done` training episodes (--lr-schedule)."""
+    if args.lr_schedule == "linear":
+        return args.lr * max(0.0, 1.0 - episodes_done / args.episodes)
+    return args.lr
+
+
 def make_optimizer(model, args: Args):
     if args.optimizer == "rmsprop":
         return torch.optim.RMSprop(model.parameters(), lr=args.lr, alpha=0.97, eps=1e-6)
@@ -692,6 +704,8 @@ def default_run_name(args: Args, default_n_cavs: int) -> str:
         variant += f"-r{args.reward}"
     if args.table_v:
         variant += "-tablev"
+    if args.lr_schedule != "constant":
+        variant += f"-lr{args.lr_schedule}"
     channel = trained_channel(dataclasses.asdict(args))
     if channel != "none":  # e.g. merge__intnet-p0.2__0
         variant += f"-{channel}"
@@ -723,7 +737,7 @@ def load_checkpoint(path: str) -> dict:
 
 
 CSV_FIELDS = ["update", "episodes", "env_steps", "wall_s", "arrival_rate", "collision_rate", "team_return",
-              "episode_len", "loss", "ac_loss", "obs_loss", "entropy", "explained_variance", *ACTION_SHARE_FIELDS, "grad_norm", "graph_density",
+              "episode_len", "loss", "ac_loss", "obs_loss", "entropy", "explained_variance", *ACTION_SHARE_FIELDS, "grad_norm", "lr", "graph_density",
               "graph_density_step_mean", "links_outside_range", "collect_s", "learn_s",
               "episodes_per_s", "env_steps_per_s"]
 
@@ -970,6 +984,9 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm)
             if not torch.isfinite(grad_norm):
                 raise NonFiniteLoss(f"gradient norm is {grad_norm.item()} at update {progress['updates'] + 1}")
+            lr = scheduled_lr(args, progress["episodes"])
+            for group in optimizer.param_groups:
+                group["lr"] = lr
             optimizer.step()
             progress["updates"] += 1
             progress["episodes"] += len(episodes)
@@ -984,7 +1001,7 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
             row = {"update": progress["updates"], "episodes": progress["episodes"], "env_steps": progress["env_steps"],
                    "wall_s": round(progress["wall_s"], 3), **stats,
                    "obs_loss": float("nan"), **{k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in losses.items()},
-                   "grad_norm": float(grad_norm), "collect_s": round(t1 - t0, 4), "learn_s": round(t2 - t1, 4),
+                   "grad_norm": float(grad_norm), "lr": optimizer.param_groups[0]["lr"], "collect_s": round(t1 - t0, 4), "learn_s": round(t2 - t1, 4),
                    "episodes_per_s": len(episodes) / (t2 - t0), "env_steps_per_s": rollout["env_steps"] / (t2 - t0)}
             with open(csv_path, "a", newline="") as fh:
                 csv.DictWriter(fh, CSV_FIELDS).writerow({k: row[k] for k in CSV_FIELDS})

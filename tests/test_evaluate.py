@@ -240,12 +240,12 @@ def test_table1_runs_lists_each_learned_run_beside_the_best_constant_and_the_rul
 
 
 def test_runs_md_lists_every_run_with_its_training_settings(tmp_path):
-    settings = dict(lr=1e-3, batch_size=25, streams=16, advantage_norm=True, entropy_coeff=0.05, value_coeff=0.01,
+    settings = dict(lr=1e-3, lr_schedule="linear", batch_size=25, streams=16, advantage_norm=True, entropy_coeff=0.05, value_coeff=0.01,
                     gamma=0.9, reward="method", updates=506)
     results = [{**fake_result("merge", "nocomm", 0, 67.0), **settings}, fake_result("merge", "intnet", 0, 12.0)]
     evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)))
     rows = [line for line in (tmp_path / "runs.md").read_text().splitlines() if line.startswith("| merge__")]
-    assert rows[0].startswith("| merge__nocomm__0 | 0.001 | 25 | 16 | yes | 0.05 | 0.01 | 0.9 | method | 1,000 | 506 | 67 | 33 |")
+    assert rows[0].startswith("| merge__nocomm__0 | 0.001 linear | 25 | 16 | yes | 0.05 | 0.01 | 0.9 | method | 1,000 | 506 | 67 | 33 |")
     assert rows[1].startswith("| merge__intnet__0 | - | - | - | - | - | - | - | - | 1,000 | - | 12 | 88 |")  # settings unknown
     with open(tmp_path / "runs.csv") as fh:
         assert next(csv.DictReader(fh))["batch_size"] == "25"

@@ -328,3 +328,19 @@ def test_resume_with_table_v_compares_the_settings_it_stands_for(short_run):
         train.resolve_resume(args, explicit)
     args, explicit = train.parse_args(["--resume", str(short_run)])
     assert train.resolve_resume(args, explicit)[0].lr == 1e-3
+
+
+def test_linear_lr_schedule_falls_to_zero_at_the_budget(tmp_path):
+    """--lr-schedule linear: each update's lr is --lr x (1 - episodes so far / --episodes), logged per
+    update; the run is named for it and a constant schedule logs --lr throughout."""
+    args, _ = train.parse_args(["--lr-schedule", "linear", "--lr", "0.002", "--episodes", "100"])
+    assert train.default_run_name(args, 4) == "highway__intnet-lrlinear__0"
+    assert [train.scheduled_lr(args, e) for e in (0, 25, 100, 130)] == [0.002, 0.0015, 0.0, 0.0]
+    assert train.scheduled_lr(train.parse_args(["--lr", "0.002"])[0], 99) == 0.002
+    result = run_train(*TINY, "--method", "nocomm", "--lr-schedule", "linear", "--episodes", "12", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    rows = read_rows(tmp_path / "intersection__nocomm-lrlinear__0")
+    done = [0] + [int(r["episodes"]) for r in rows[:-1]]
+    assert len(rows) > 2 and [float(r["lr"]) for r in rows] == pytest.approx([1e-3 * (1 - d / 12) for d in done])
+    result = run_train(*TINY, "--method", "nocomm", "--episodes", "4", "--out", str(tmp_path))
+    assert all(float(r["lr"]) == 1e-3 for r in read_rows(tmp_path / "intersection__nocomm__0"))
