@@ -208,13 +208,31 @@ TRAINING_FIELDS = ("lr", "lr_schedule", "batch_size", "streams", "advantage_norm
 """The learner settings listed beside each run in runs.csv / runs.md (train.Args fields)."""
 
 
+LATE_WINDOW = 5000  # episodes: the end of training that late_training_arrival averages over
+
+
+def late_training_arrival(progress: Optional[dict], window: int = LATE_WINDOW) -> Optional[float]:
+    """Arrival % of the last `window` training episodes (progress.csv, each update weighted by its episodes).
+
+    Beside the final checkpoint's test arrival: those episodes were played by the last few hundred
+    policies of the run, not one, so a run whose final checkpoint is an unlucky (or lucky) snapshot of
+    a policy that still moves shows it as a gap between the two. None without a progress.csv."""
+    if progress is None:
+        return None
+    per_update = np.diff(np.concatenate([[0.0], progress["episodes"]]))
+    late = progress["episodes"] > progress["episodes"][-1] - window
+    return float(np.sum(progress["arrival_rate"][late] * per_update[late]) / np.sum(per_update[late]))
+
+
 def training_settings(run: dict) -> dict:
     """A run's learner settings (its config.json, through train.saved_args for runs saved before a
-    field existed) and its number of updates (progress.csv); derived, so never cached."""
+    field existed), its number of updates and its late training arrival (progress.csv); derived, so
+    never cached."""
     args = train.saved_args(run["config"]["args"])
     progress = read_progress(run)
     return {**{k: getattr(args, k) for k in TRAINING_FIELDS},
-            "updates": int(progress["update"][-1]) if progress is not None else None}
+            "updates": int(progress["update"][-1]) if progress is not None else None,
+            "late_train_arrival": late_training_arrival(progress)}
 
 
 def run_key(run: dict) -> dict:
@@ -624,8 +642,8 @@ def table1_runs(runs: list[dict], references: dict, args: Args, common: str) -> 
         return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
 
     rows, csv_rows = [], []
-    fields = ("arrival_rate", "collision_rate", "discounted_team_return", "entropy", "explained_variance",
-              *train.ACTION_SHARE_FIELDS)
+    fields = ("arrival_rate", "late_train_arrival", "collision_rate", "discounted_team_return", "entropy",
+              "explained_variance", *train.ACTION_SHARE_FIELDS)
     for sc in SCENARIO_LABEL:
         refs = references.get((sc, default_n(sc)), {})
         floor = best_constant(refs)
@@ -633,7 +651,8 @@ def table1_runs(runs: list[dict], references: dict, args: Args, common: str) -> 
         for r in learned:
             beats = beats_floor([r], floor[1] if floor else None)
             rows.append([SCENARIO_LABEL[sc], METHOD_LABEL[r["method"]], str(r["seed"]), f"{r['trained_episodes']:,}",
-                         f"{r['arrival_rate']:.0f}" + (" †" if beats is False else ""), f"{r['collision_rate']:.0f}",
+                         f"{r['arrival_rate']:.0f}" + (" †" if beats is False else ""),
+                         number(r.get("late_train_arrival"), 0), f"{r['collision_rate']:.0f}",
                          number(r.get("discounted_team_return"), 2), number(r.get("entropy"), 2),
                          number(r.get("explained_variance"), 2), shares(r)])
             csv_rows.append({"scenario": sc, "policy": r["method"], "seed": r["seed"], "trained_episodes": r["trained_episodes"],
@@ -641,20 +660,24 @@ def table1_runs(runs: list[dict], references: dict, args: Args, common: str) -> 
         for ref_name in [floor[0], "rule"] if floor else []:
             ref = refs.get(ref_name)
             if ref is not None:
-                rows.append([SCENARIO_LABEL[sc], REFERENCE_LABEL[ref_name], "-", "-", f"{ref['arrival_rate']:.0f}",
+                rows.append([SCENARIO_LABEL[sc], REFERENCE_LABEL[ref_name], "-", "-", f"{ref['arrival_rate']:.0f}", "-",
                              f"{ref['collision_rate']:.0f}", number(ref.get("discounted_team_return"), 2), "-", "-",
                              shares(ref)])
                 csv_rows.append({"scenario": sc, "policy": ref_name, "seed": None, "trained_episodes": None,
                                  **{k: ref.get(k) for k in fields}, "beats_best_constant": None})
     return write_table(os.path.join(args.results, "table1_runs"),
                        f"Table I, run by run: collisions, return, entropy, critic and actions, scenarios {args.env_version}",
-                       ["Scenario", "Policy", "Seed", "Episodes", "Arrival %", "Collision %",
+                       ["Scenario", "Policy", "Seed", "Episodes", "Arrival %", f"Training arrival %, last {LATE_WINDOW // 1000}k episodes",
+                        "Collision %",
                         f"Discounted team return (gamma {args.gamma})", "Entropy", "Explained variance",
                         "Action shares L / I / R / F / S"], rows, csv_rows,
                        [common, "each scenario's learned runs, then its best constant action (by arrival) and the "
                         "privileged rule on the same test seeds", "entropy: mean entropy of the policy on the test "
                         "episodes (ln 5 = 1.61 is uniform over the actions; IC3Net's adds its gate's, up to ln 10); explained variance: 1 - Var(R - V) / Var(R) of the critic on "
-                        "the test episodes' credited returns", "† as in Table I"])
+                        "the test episodes' credited returns", "† as in Table I", f"training arrival: the last "
+                        f"{LATE_WINDOW:,} training episodes of progress.csv, played by the run's last policies (actions "
+                        "sampled, training seeds); far from the test arrival, the final checkpoint is a lucky or unlucky "
+                        "snapshot of a policy that still moves"])
 
 
 def make_tables(results: list[dict], args: Args, references: Optional[dict] = None) -> str:
@@ -789,7 +812,7 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
                   "eval_channel", "trained_episodes", "mode", "episodes", "eval_seeds", "arrival_rate", "collision_rate",
                   "team_return", "discounted_team_return", "graph_density", "payload_bytes", "fleet_bytes_per_step",
                   "delivered_fraction", "links_outside_range", "entropy", "explained_variance", *train.ACTION_SHARE_FIELDS,
-                  *TRAINING_FIELDS, "updates"]
+                  *TRAINING_FIELDS, "updates", "late_train_arrival"]
         writer = csv.DictWriter(fh, fields)
         writer.writeheader()
         writer.writerows({k: r.get(k) for k in fields} for r in all_results)

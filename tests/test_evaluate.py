@@ -223,16 +223,16 @@ def test_table1_runs_lists_each_learned_run_beside_the_best_constant_and_the_rul
                            "rule": {**fake_reference("rule", 97.0, "merge"), **shares, "share_IDLE": 0.7}}}
     learned = {**fake_result("merge", "intnet", 0, 66.0), "entropy": 0.7, "explained_variance": 0.18,
                "discounted_team_return": 5.29, **shares, "share_FASTER": 0.64, "share_SLOWER": 0.36}
-    flat = {**fake_result("merge", "nocomm", 0, 13.0), "entropy": 0.01, "explained_variance": 0.5,
+    flat = {**fake_result("merge", "nocomm", 0, 13.0), "late_train_arrival": 40.2, "entropy": 0.01, "explained_variance": 0.5,
             "discounted_team_return": 3.6, **shares, "share_LANE_LEFT": 1.0}
     other = fake_result("merge", "intnet", 0, 90.0, horizon=4)  # not a main-setting run: not listed
     evaluate.make_tables([learned, flat, other], evaluate.Args(results=str(tmp_path)), refs)
     rows = [line for line in (tmp_path / "table1_runs.md").read_text().splitlines() if line.startswith("| Lane Merging")]
     assert rows == [
-        "| Lane Merging | No Comm | 0 | 1,000 | 13 † | 87 | 3.60 | 0.01 | 0.50 | 1.00 / 0.00 / 0.00 / 0.00 / 0.00 |",
-        "| Lane Merging | IntNet (Ours) | 0 | 1,000 | 66 | 34 | 5.29 | 0.70 | 0.18 | 0.00 / 0.00 / 0.00 / 0.64 / 0.36 |",
-        "| Lane Merging | *always LANE_LEFT* | - | - | 12 | 88 | 1.00 | - | - | 1.00 / 0.00 / 0.00 / 0.00 / 0.00 |",
-        "| Lane Merging | *rule (privileged)* | - | - | 97 | 3 | 1.00 | - | - | 0.00 / 0.70 / 0.00 / 0.00 / 0.00 |"]
+        "| Lane Merging | No Comm | 0 | 1,000 | 13 † | 40 | 87 | 3.60 | 0.01 | 0.50 | 1.00 / 0.00 / 0.00 / 0.00 / 0.00 |",
+        "| Lane Merging | IntNet (Ours) | 0 | 1,000 | 66 | - | 34 | 5.29 | 0.70 | 0.18 | 0.00 / 0.00 / 0.00 / 0.64 / 0.36 |",
+        "| Lane Merging | *always LANE_LEFT* | - | - | 12 | - | 88 | 1.00 | - | - | 1.00 / 0.00 / 0.00 / 0.00 / 0.00 |",
+        "| Lane Merging | *rule (privileged)* | - | - | 97 | - | 3 | 1.00 | - | - | 0.00 / 0.70 / 0.00 / 0.00 / 0.00 |"]
     with open(tmp_path / "table1_runs.csv") as fh:
         csv_rows = list(csv.DictReader(fh))
     assert [(r["policy"], r["beats_best_constant"]) for r in csv_rows] == [
@@ -269,6 +269,15 @@ def test_tables_are_built_from_whatever_runs_exist(tmp_path):
     assert "missing runs: Scheduler" in table3
     table2 = (tmp_path / "table2_scalability.md").read_text()
     assert "| 8 | - | 40.0 (n=1) |" in table2
+
+
+def test_late_training_arrival_weights_the_last_updates_by_their_episodes():
+    """The last LATE_WINDOW episodes of progress.csv: each update weighted by the episodes it ended."""
+    progress = {"episodes": np.array([1000.0, 4000.0, 6000.0, 6010.0]), "arrival_rate": np.array([0.0, 10.0, 50.0, 100.0])}
+    # window 5000: the updates that end after episode 6010 - 5000, whole (3000 + 2000 + 10 episodes)
+    assert evaluate.late_training_arrival(progress) == pytest.approx((10 * 3000 + 50 * 2000 + 100 * 10) / 5010)
+    assert evaluate.late_training_arrival(progress, window=5) == 100.0  # whole updates: the last one alone
+    assert evaluate.late_training_arrival(None) is None
 
 
 def test_fig7_moments_entering_and_leaving():
