@@ -6,7 +6,8 @@
     python sweep.py fig8                        # Fig. 8: IntNet on the merge, H = 1..6
     python sweep.py all --dry-run               # print every train.py command and what it would do
     python sweep.py table1 --address auto       # fan the runs out over a running Ray cluster
-    python sweep.py table1 --only 'intersection__*,merge__*'   # some of a table's runs (globs on folder names)
+    python sweep.py table1 --only 'intersection__*,merge__*'   # some runs (globs on folder names), glob by glob
+    python sweep.py table1 table3                # several tables, in this order (shared runs once)
 
 Each run is one `python train.py ...` process, the exact command the README gives for that table,
 with `--learner-threads 1` (one core per run). A run whose folder already holds a checkpoint is
@@ -219,7 +220,8 @@ def run_all(todo: list[tuple[str, list[str], str]], use_ray: bool, address, cpus
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("table", choices=TABLES + ("all",), help="which table's runs (all = every table's, each run once)")
+    parser.add_argument("table", nargs="+", choices=TABLES + ("all",),
+                        help="which tables' runs, in this order (all = every table's; a run shared by two is run once)")
     parser.add_argument("--seeds", default="0,1,2", help="comma-separated run seeds (the paper: three) (default: 0,1,2)")
     parser.add_argument("--episodes", type=int, default=PAPER_EPISODES,
                         help=f"training budget of every run, in episodes (default: the paper's {PAPER_EPISODES:,})")
@@ -230,8 +232,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--no-ray", action="store_true", help="run one after another even when Ray is installed")
     parser.add_argument("--dry-run", action="store_true", help="print each run's command and what it would do, run nothing")
     parser.add_argument("--only", default="",
-                        help="comma-separated globs on run folder names: run only the matching runs, in the table's "
-                             "order (e.g. 'intersection__*,merge__*' or '*__intnet__*'); default: every run")
+                        help="comma-separated globs on run folder names: run only the matching runs, glob by glob, "
+                             "each glob's in table order (e.g. 'intersection__*,merge__*' or '*__intnet__*'); "
+                             "default: every run")
     parser.add_argument("--collect", default=None, metavar="DIR",
                         help="run nothing: copy each finished run's config.json, progress.csv, checkpoint.pt and "
                              "commands.txt into DIR/<run> (e.g. results/runs, the folders this repository commits)")
@@ -267,7 +270,7 @@ def main(argv=None) -> int:
         parser.error(f"--train-flags {args.train_flags!r} is not valid for train.py (see python train.py --help)")
 
     runs, seen = [], set()
-    for table in (TABLES if args.table == "all" else (args.table,)):
+    for table in [t for name in args.table for t in (TABLES if name == "all" else (name,))]:
         for run in table_runs(table, seeds):
             run = Run(run.flags + extra)  # the extra flags are part of the run (and of its folder name)
             if run.name not in seen:
@@ -275,9 +278,10 @@ def main(argv=None) -> int:
                 runs.append(run)
     if args.only:
         globs = [g.strip() for g in args.only.split(",") if g.strip()]
-        matching = [run for run in runs if any(fnmatch.fnmatchcase(run.name, g) for g in globs)]
+        # in the order of the globs, each glob's runs in table order
+        matching = list({run.name: run for g in globs for run in runs if fnmatch.fnmatchcase(run.name, g)}.values())
         if not matching:
-            parser.error(f"--only {args.only!r} matches none of the {len(runs)} run folders of {args.table} "
+            parser.error(f"--only {args.only!r} matches none of the {len(runs)} run folders of {' '.join(args.table)} "
                          f"(names look like {runs[0].name}; see --dry-run without --only)")
         runs = matching
     if args.collect:

@@ -94,17 +94,26 @@ def test_sweep_starts_skips_and_resumes_runs(tmp_path):
     assert later.stdout.count("not finished") == 2 and not (tmp_path / "none").exists()
 
 
-def test_only_keeps_the_matching_runs_in_table_order(tmp_path):
+def test_only_keeps_the_matching_runs_glob_by_glob(tmp_path):
     result = sweep_cmd("table1", "--seeds", "0,1", "--only", "merge__*,*__intnet__1", "--out", str(tmp_path), "--dry-run")
     assert result.returncode == 0, result.stderr
     listed = [line.split()[0] for line in result.stdout.splitlines() if "-> 100,000 episodes" in line]
-    assert listed == ([f"merge__{m}__0" for m in sweep.METHODS] + ["highway__intnet__1", "intersection__intnet__1"] +
-                      [f"merge__{m}__1" for m in sweep.METHODS] + ["highway-far__intnet__1"])
+    assert listed == ([f"merge__{m}__{s}" for s in (0, 1) for m in sweep.METHODS] +  # merge__intnet__1 once
+                      ["highway__intnet__1", "intersection__intnet__1", "highway-far__intnet__1"])
     assert "13 runs" in result.stdout
+
+
+def test_several_tables_run_in_the_order_given_and_shared_runs_once(tmp_path):
+    result = sweep_cmd("table3", "table2", "--seeds", "0", "--only", "*intnet*", "--out", str(tmp_path), "--dry-run")
+    assert result.returncode == 0, result.stderr
+    listed = [line.split()[0] for line in result.stdout.splitlines() if "-> 100,000 episodes" in line]
+    assert listed == ["intersection__intnet__0", "intersection__intnet-nosched__0"] + [
+        f"intersection__intnet-n{n}__0" for n in (2, 6, 8, 10)]
 
 
 @pytest.mark.parametrize("flags, expected", [
     (["table3", "--only", "merge__*"], "--only 'merge__*' matches none of the 6 run folders of table3"),
+    (["table1", "tableX"], "invalid choice: 'tableX'"),
     (["table9"], "invalid choice: 'table9'"),
     (["table1", "--seeds", "a,b"], "--seeds must be comma-separated integers"),
     (["table1", "--episodes", "0"], "--episodes must be a positive integer"),
