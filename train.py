@@ -124,8 +124,9 @@ class Args:
     """learning rate (Table V: 0.0001, with --table-v)"""
     lr_schedule: str = "constant"
     """constant (Table V) | linear: the learning rate falls linearly from --lr at episode 0 to 0 at --episodes
-    (set before each update from the episodes trained so far; a --resume with a larger --episodes stretches
-    what is left of it). Not in the paper; a non-constant schedule gets a -lr<schedule> run name suffix"""
+    (set before each update from the episodes trained so far; a --resume with another --episodes goes on
+    falling from the lr the run had reached, to 0 at the new budget). Not in the paper; a non-constant
+    schedule gets a -lr<schedule> run name suffix"""
     optimizer: str = "rmsprop"
     """rmsprop (MAGIC's: alpha 0.97, eps 1e-6) | adam"""
     gamma: float = 0.9
@@ -676,10 +677,15 @@ def compute_losses(rollout: dict, reward_type: str, args: Args) -> dict:
     return losses
 
 
-def scheduled_lr(args: Args, episodes_done: int) -> float:
-    """The learning rate of the update that starts after `episodes_done` training episodes (--lr-schedule)."""
+def scheduled_lr(args: Args, episodes_done: int, anchor: Optional[list] = None) -> float:
+    """The learning rate of the update that starts after `episodes_done` training episodes (--lr-schedule).
+
+    linear: from lr0 at episode e0 to 0 at --episodes, with (e0, lr0) = `anchor`, (0, --lr) for a run
+    trained at one budget; a resume that changes the budget anchors the line where the run stands
+    (train(): progress["lr_anchor"]), so the lr goes on falling from its current value, never jumps."""
     if args.lr_schedule == "linear":
-        return args.lr * max(0.0, 1.0 - episodes_done / args.episodes)
+        e0, lr0 = anchor if anchor is not None else (0, args.lr)
+        return lr0 * max(0.0, 1.0 - (episodes_done - e0) / (args.episodes - e0)) if args.episodes > e0 else 0.0
     return args.lr
 
 
@@ -849,6 +855,11 @@ def resolve_resume(args: Args, explicit: set) -> tuple[Args, dict]:
         if getattr(args, name) != getattr(saved, name):
             raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)} conflicts with the "
                              f"resumed run's value {getattr(saved, name)}; only --episodes may change on --resume")
+    if ("episodes" in explicit and saved.lr_schedule != "constant" and args.episodes > saved.episodes
+            and ckpt["episodes"] >= saved.episodes):
+        raise ValueError(f"{args.resume} finished its {saved.lr_schedule} lr schedule at {saved.episodes} episodes "
+                         f"(lr 0); extending it to {args.episodes} would train at lr 0: start a new run with "
+                         f"--episodes {args.episodes} instead")
     if "episodes" in explicit:
         saved.episodes = args.episodes
     saved.resume = args.resume
@@ -906,12 +917,17 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
     reward_type = model.reward_type if args.reward == "method" else args.reward
     optimizer = make_optimizer(model, args)
     envs = make_envs(args)  # the B streams; every update starts each one at a fresh episode
-    progress = dict(episodes=0, updates=0, env_steps=0, wall_s=0.0, episodes_started=0, stream_episodes=None)
+    progress = dict(episodes=0, updates=0, env_steps=0, wall_s=0.0, episodes_started=0, stream_episodes=None,
+                    lr_anchor=None)
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])
         progress = {**progress, **ckpt["progress"]}
         set_rng_states(ckpt["rng"])
+        old_budget = ckpt["config"]["episodes"]
+        if args.lr_schedule != "constant" and old_budget != args.episodes:  # a new budget: go on from today's lr
+            before = dataclasses.replace(args, episodes=old_budget)
+            progress["lr_anchor"] = [progress["episodes"], scheduled_lr(before, progress["episodes"], progress["lr_anchor"])]
     if progress["stream_episodes"] is None:  # a new run (or one of the multi-process trainer): next seeds
         if progress["episodes"]:
             print(f"train.py: note: {args.resume} was trained by the multi-process trainer; it continues with "
@@ -984,7 +1000,7 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
             grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm)
             if not torch.isfinite(grad_norm):
                 raise NonFiniteLoss(f"gradient norm is {grad_norm.item()} at update {progress['updates'] + 1}")
-            lr = scheduled_lr(args, progress["episodes"])
+            lr = scheduled_lr(args, progress["episodes"], progress["lr_anchor"])
             for group in optimizer.param_groups:
                 group["lr"] = lr
             optimizer.step()

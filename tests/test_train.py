@@ -344,3 +344,24 @@ def test_linear_lr_schedule_falls_to_zero_at_the_budget(tmp_path):
     assert len(rows) > 2 and [float(r["lr"]) for r in rows] == pytest.approx([1e-3 * (1 - d / 12) for d in done])
     result = run_train(*TINY, "--method", "nocomm", "--episodes", "4", "--out", str(tmp_path))
     assert all(float(r["lr"]) == 1e-3 for r in read_rows(tmp_path / "intersection__nocomm__0"))
+
+
+def test_linear_lr_schedule_goes_on_falling_when_a_resume_changes_the_budget(tmp_path):
+    """A run stopped at d of a 24-episode budget and resumed to 48 continues from its lr, 1e-3 (1 - d/24),
+    down to 0 at 48: no jump back up; a run that finished its schedule is not extended at lr 0."""
+    run = tmp_path / "intersection__nocomm-lrlinear__0"
+    assert run_train(*TINY, "--method", "nocomm", "--lr-schedule", "linear", "--episodes", "8", "--out",
+                     str(tmp_path)).returncode == 0
+    refused = run_train("--resume", str(run), "--episodes", "16")
+    assert refused.returncode == 2 and "finished its linear lr schedule at 8 episodes" in refused.stderr
+    ckpt = train.load_checkpoint(str(run))   # as if it had been stopped at d episodes of a 24-episode budget
+    ckpt["config"]["episodes"] = 24
+    train.save_checkpoint(str(run / "checkpoint.pt"), ckpt)
+    d = ckpt["episodes"]
+    assert run_train("--resume", str(run), "--episodes", "48").returncode == 0
+    rows = read_rows(run)
+    resumed = [r for r in rows if int(r["update"]) > ckpt["progress"]["updates"]]
+    lr0 = 1e-3 * (1 - d / 24)
+    done = [d] + [int(r["episodes"]) for r in resumed[:-1]]
+    assert [float(r["lr"]) for r in resumed] == pytest.approx([lr0 * (1 - (e - d) / (48 - d)) for e in done])
+    assert train.load_checkpoint(str(run))["progress"]["lr_anchor"] == pytest.approx([d, lr0])
