@@ -211,28 +211,34 @@ TRAINING_FIELDS = ("lr", "lr_schedule", "batch_size", "streams", "advantage_norm
 LATE_WINDOW = 5000  # episodes: the end of training that late_training_arrival averages over
 
 
-def late_training_arrival(progress: Optional[dict], window: int = LATE_WINDOW) -> Optional[float]:
-    """Arrival % of the last `window` training episodes (progress.csv, each update weighted by its episodes).
+def late_training_arrival(progress: Optional[dict], window: int = LATE_WINDOW,
+                          up_to: Optional[int] = None) -> Optional[float]:
+    """Arrival % of the last `window` training episodes up to episode `up_to` (default: the last row; the
+    checkpoint's count, for a run whose log has run past its checkpoint), each update weighted by its episodes.
 
     Beside the final checkpoint's test arrival: those episodes were played by the last few hundred
     policies of the run, not one, so a run whose final checkpoint is an unlucky (or lucky) snapshot of
     a policy that still moves shows it as a gap between the two. None without a progress.csv."""
     if progress is None:
         return None
-    per_update = np.diff(np.concatenate([[0.0], progress["episodes"]]))
-    late = progress["episodes"] > progress["episodes"][-1] - window
+    episodes = progress["episodes"]
+    per_update = np.diff(np.concatenate([[0.0], episodes]))
+    end = episodes[-1] if up_to is None else up_to
+    late = (episodes > end - window) & (episodes <= end)
+    if not late.any():
+        return None
     return float(np.sum(progress["arrival_rate"][late] * per_update[late]) / np.sum(per_update[late]))
 
 
-def training_settings(run: dict) -> dict:
+def training_settings(run: dict, trained_episodes: Optional[int] = None) -> dict:
     """A run's learner settings (its config.json, through train.saved_args for runs saved before a
-    field existed), its number of updates and its late training arrival (progress.csv); derived, so
-    never cached."""
+    field existed), its number of updates and its late training arrival (progress.csv, up to the
+    evaluated checkpoint's `trained_episodes`); derived, so never cached."""
     args = train.saved_args(run["config"]["args"])
     progress = read_progress(run)
     return {**{k: getattr(args, k) for k in TRAINING_FIELDS},
             "updates": int(progress["update"][-1]) if progress is not None else None,
-            "late_train_arrival": late_training_arrival(progress)}
+            "late_train_arrival": late_training_arrival(progress, up_to=trained_episodes)}
 
 
 def run_key(run: dict) -> dict:
@@ -489,12 +495,14 @@ def cell(values: list[float], digits: int = 1, ci: Optional[tuple] = None) -> st
 
 
 # The 95% interval beside mean ± std. Three seeds give a sample std that is itself very uncertain, and a
-# run's rate is an estimate from 100 test episodes, so the interval is a bootstrap in two stages, the way
-# rliable (Agarwal et al., NeurIPS 2021) bootstraps: within every stratum (one cell; for an aggregate over
-# scenarios, one scenario each) the runs are resampled with replacement, and each run drawn has its test
-# episodes resampled with replacement. The statistic is the one the tables print: the mean over runs (and
-# over strata) of each run's rate. Percentile interval, BOOTSTRAP_REPS replicates, a fixed generator seed:
-# the same runs give the same interval every time.
+# run's rate is an estimate from 100 test episodes, so the interval is a bootstrap in two stages. Stage 1 is
+# rliable's stratified bootstrap (Agarwal et al., NeurIPS 2021): within every stratum (one cell; for an
+# aggregate over scenarios, one scenario each) the runs are resampled with replacement. Stage 2 is this
+# project's addition: each run drawn has its test episodes resampled with replacement. The statistic is the
+# one the tables print: the mean over runs (and over strata) of each run's rate. Percentile interval,
+# BOOTSTRAP_REPS replicates, a fixed generator seed: the same runs give the same interval every time. With
+# three seeds its coverage is only approximate (bootstrap_coverage: 98% when the seeds' true rates are
+# equal, 86% and 81% when they spread with a std of 8 and 15 points, the paper's range).
 BOOTSTRAP_REPS = 10_000
 EPISODE_FIELD = {"arrival_rate": ("arrived_all", 100.0), "collision_rate": ("collided", 100.0),
                  "graph_density": ("graph_density", 1.0)}  # metric -> (per-episode field, scale)
@@ -533,6 +541,23 @@ def stratified_bootstrap_ci(strata: list[list[np.ndarray]], reps: int = BOOTSTRA
     tail = 100 * (1 - confidence) / 2
     low, high = np.percentile(total, [tail, 100 - tail])
     return float(low), float(high)
+
+
+def bootstrap_coverage(seed_sd: float, trials: int = 400, rate: float = 0.7, seeds: int = 3, episodes: int = 100,
+                       reps: int = 2000, seed: int = 1) -> float:
+    """How often stratified_bootstrap_ci's 95% interval holds the true mean rate, simulated: each trial
+    draws `seeds` true rates ~ N(rate, seed_sd) (clipped to [0, 1]) and `episodes` Bernoulli test
+    episodes for each. The README quotes seed_sd 0, 0.08, 0.15:
+        python -c "import evaluate; print([evaluate.bootstrap_coverage(s) for s in (0, 0.08, 0.15)])"
+    """
+    rng = np.random.default_rng(seed)
+    hits = 0
+    for t in range(trials):
+        true = np.clip(rng.normal(rate, seed_sd, seeds), 0.0, 1.0)
+        runs = [100.0 * (rng.random(episodes) < p) for p in true]
+        low, high = stratified_bootstrap_ci([runs], reps=reps, seed=t)
+        hits += low <= 100.0 * rate <= high
+    return hits / trials
 
 
 def runs_ci(strata_runs: list[list[dict]], metric: str) -> tuple[float, float]:
@@ -850,22 +875,28 @@ def runs_table(results: list[dict], args: Args) -> str:
 # ----------------------------------------------------------------------------------------------
 # The paper's numbers as printed (mean ± std over its three seeds, 100 test episodes); Fig. 8 has no
 # printed numbers, only its claim (H = 2 best). They are targets to compare with, never used to compute ours.
-PAPER_TABLE1 = {  # arrival %, Table I
-    "nocomm": {"highway": (62.6, 3.6), "intersection": (65.3, 8.4), "merge": (10.3, 6.4)},
-    "ic3net": {"highway": (59.5, 6.1), "intersection": (70.7, 6.3), "merge": (10.5, 8.3)},
-    "commnet": {"highway": (64.1, 8.4), "intersection": (41.0, 8.2), "merge": (26.3, 7.6)},
-    "magic": {"highway": (77.6, 8.1), "intersection": (75.4, 6.7), "merge": (66.1, 10.1)},
-    "intnet": {"highway": (97.1, 2.6), "intersection": (89.7, 5.9), "merge": (93.2, 9.9)},
+PAPER_TABLE1 = {  # arrival %, Table I, as printed
+    "nocomm": {"highway": "62.6 ± 3.6", "intersection": "65.3 ± 8.4", "merge": "10.3 ± 6.4"},
+    "ic3net": {"highway": "59.5 ± 6.1", "intersection": "70.7 ± 6.3", "merge": "10.5 ± 8.3"},
+    "commnet": {"highway": "64.1 ± 8.4", "intersection": "41.0 ± 8.2", "merge": "26.3 ± 7.6"},
+    "magic": {"highway": "77.6 ± 8.1", "intersection": "75.4 ± 6.7", "merge": "66.1 ± 10.1"},
+    "intnet": {"highway": "97.1 ± 2.6", "intersection": "89.7 ± 5.9", "merge": "93.2 ± 9.9"},
 }
-PAPER_TABLE2 = {  # collision %, Table II (intersection)
-    2: {"intnet": (0.0, 0.12), "ic3net": (0.0, 0.05)}, 4: {"intnet": (1.1, 1.5), "ic3net": (2.2, 1.8)},
-    6: {"intnet": (1.7, 1.6), "ic3net": (8.6, 3.5)}, 8: {"intnet": (3.5, 4.5), "ic3net": (12.3, 5.12)},
-    10: {"intnet": (5.2, 5.1), "ic3net": (15.4, 7.4)},
+PAPER_TABLE2 = {  # collision %, Table II (intersection), as printed
+    2: {"intnet": "0.0 ± 0.12", "ic3net": "0.0 ± 0.05"}, 4: {"intnet": "1.1 ± 1.5", "ic3net": "2.2 ± 1.8"},
+    6: {"intnet": "1.7 ± 1.6", "ic3net": "8.6 ± 3.5"}, 8: {"intnet": "3.5 ± 4.5", "ic3net": "12.3 ± 5.12"},
+    10: {"intnet": "5.2 ± 5.1", "ic3net": "15.4 ± 7.4"},
 }
-PAPER_TABLE3 = {  # Table III (IntNet, intersection): graph density, success %
-    False: {"graph_density": (1.0, 0.0), "arrival_rate": (86.3, 5.1)},
-    True: {"graph_density": (0.41, 0.4), "arrival_rate": (88.2, 5.8)},
+PAPER_TABLE3 = {  # Table III (IntNet, intersection): graph density, success %, as printed
+    False: {"graph_density": "1.0 ± 0.0", "arrival_rate": "86.3 ± 5.1"},
+    True: {"graph_density": "0.41 ± 0.4", "arrival_rate": "88.2 ± 5.8"},
 }
+
+
+def paper_value(printed: str) -> tuple[float, float]:
+    """'62.6 ± 3.6' -> (62.6, 3.6): the paper's mean and std as numbers."""
+    mean, std = printed.split("±")
+    return float(mean), float(std)
 
 
 def measured(runs: list[dict], metric: str, digits: int = 1) -> dict:
@@ -879,12 +910,8 @@ def measured(runs: list[dict], metric: str, digits: int = 1) -> dict:
             "text": stat_cell(runs, metric, digits)}
 
 
-def paper_text(value: tuple, digits: int = 1) -> str:
-    return f"{value[0]:.{digits}f} ± {value[1]:.{digits}f}"
-
-
-def difference(ours: dict, paper: tuple, digits: int = 1) -> str:
-    return "-" if ours["n"] == 0 else f"{ours['mean'] - paper[0]:+.{digits}f}"
+def difference(ours: dict, paper: str, digits: int = 1) -> str:
+    return "-" if ours["n"] == 0 else f"{ours['mean'] - paper_value(paper)[0]:+.{digits}f}"
 
 
 def verdict(ok: Optional[bool], complete: bool, n_min: int) -> str:
@@ -903,7 +930,8 @@ def paper_comparison(results: list[dict], references: dict, args: Args) -> str:
     reference rows, and each of the paper's claims checked by a rule fixed here (written beside it)."""
     md, csv_rows = [f"## Side by side with the paper (scenarios {args.env_version})", ""], []
 
-    def add_csv(table, key, metric, ours, paper):
+    def add_csv(table, key, metric, ours, printed):
+        paper = None if printed is None else paper_value(printed)
         csv_rows.append({"table": table, "cell": key, "metric": metric, "ours_mean": ours["mean"], "ours_std": ours["std"],
                          "ours_ci95_low": ours["low"], "ours_ci95_high": ours["high"], "ours_n_seeds": ours["n"],
                          "ours_budget": ours["budget"], "paper_mean": None if paper is None else paper[0],
@@ -920,7 +948,7 @@ def paper_comparison(results: list[dict], references: dict, args: Args) -> str:
         for m in METHOD_ORDER:
             ours, paper = cells[(m, sc)], PAPER_TABLE1[m][sc]
             md.append(f"| {SCENARIO_LABEL[sc]} | {METHOD_LABEL[m]} | {ours['text']} | {ours['budget']} | "
-                      f"{paper_text(paper)} | {difference(ours, paper)} |")
+                      f"{paper} | {difference(ours, paper)} |")
             add_csv("I", f"{m}/{sc}", "arrival_rate", ours, paper)
         refs = references.get((sc, default_n(sc)), {})
         floor = best_constant(refs)
@@ -936,8 +964,7 @@ def paper_comparison(results: list[dict], references: dict, args: Args) -> str:
     for n in TABLE2_CAVS:
         for m in ("intnet", "ic3net"):
             ours, paper = t2[(m, n)], PAPER_TABLE2[n][m]
-            md.append(f"| {n} | {METHOD_LABEL[m]} | {ours['text']} | {ours['budget']} | {paper_text(paper, 2 if n == 2 else 1)} | "
-                      f"{difference(ours, paper)} |")
+            md.append(f"| {n} | {METHOD_LABEL[m]} | {ours['text']} | {ours['budget']} | {paper} | {difference(ours, paper)} |")
             add_csv("II", f"{m}/n={n}", "collision_rate", ours, paper)
     md.append("")
 
@@ -951,7 +978,7 @@ def paper_comparison(results: list[dict], references: dict, args: Args) -> str:
         for metric, digits in (("graph_density", 2), ("arrival_rate", 1)):
             ours, paper = t3[sched][metric], PAPER_TABLE3[sched][metric]
             md.append(f"| {label} | {'graph density' if metric == 'graph_density' else 'success %'} | {ours['text']} | "
-                      f"{ours['budget']} | {paper_text(paper, digits)} | {difference(ours, paper, digits)} |")
+                      f"{ours['budget']} | {paper} | {difference(ours, paper, digits)} |")
             add_csv("III", f"{'scheduler' if sched else 'no scheduler'}", metric, ours, paper)
     md.append("")
 
@@ -975,19 +1002,27 @@ def paper_comparison(results: list[dict], references: dict, args: Args) -> str:
         rival = max((m for m in METHOD_ORDER if m != "intnet"), key=lambda m: cells[(m, sc)]["mean"])
         ours, best = cells[("intnet", sc)], cells[(rival, sc)]
         ok = ok and ours["mean"] > best["mean"]
-        overlap = not (ours["low"] > best["high"] or ours["high"] < best["low"])
+        known = not any(math.isnan(x) for x in (ours["low"], ours["high"], best["low"], best["high"]))
+        overlap = known and not (ours["low"] > best["high"] or ours["high"] < best["low"])
         lines.append(f"{SCENARIO_LABEL[sc]}: IntNet {ours['mean']:.1f} vs {METHOD_LABEL[rival]} {best['mean']:.1f}"
                      + (" (CIs overlap)" if overlap else ""))
-    n_min = min((c["n"] for c in cells.values()), default=0)
+
+    def fewest_seeds(group):  # over the cells that have runs (a missing cell is reported as such)
+        return min((c["n"] for c in group if c["n"]), default=0)
+
+    n_min = fewest_seeds(cells.values())
     md.append("| IntNet has the highest arrival rate in all three scenarios (Table I) | IntNet's mean above every "
               "baseline's in each scenario | " + ("; ".join(lines) or "-") + f" | {verdict(ok, len(have) == 3, n_min)} |")
     # 2. merge hardest for the baselines
     baselines = [m for m in METHOD_ORDER if m != "intnet" and all(cells[(m, sc)]["n"] for sc in PAPER_SCENARIOS)]
-    lowest = {m: min(PAPER_SCENARIOS, key=lambda sc: cells[(m, sc)]["mean"]) for m in baselines}
-    ok = None if not baselines else all(v == "merge" for v in lowest.values())
+    merge_lowest = {m: cells[(m, "merge")]["mean"] <= min(cells[(m, sc)]["mean"] for sc in PAPER_SCENARIOS)
+                    for m in baselines}  # a tie with another scenario counts as lowest
+    ok = None if not baselines else all(merge_lowest.values())
     md.append("| Lane merging is the hardest scenario for the baselines (§IV-A) | merge is each baseline's lowest arrival "
-              "of the three | " + ("; ".join(f"{METHOD_LABEL[m]}: lowest on {SCENARIO_LABEL[v]}" for m, v in lowest.items())
-                                   or "-") + f" | {verdict(ok, len(baselines) == 4, n_min)} |")
+              "of the three (ties count) | " + ("; ".join(
+                  f"{METHOD_LABEL[m]}: " + " / ".join(f"{cells[(m, sc)]['mean']:.1f}" for sc in PAPER_SCENARIOS)
+                  + ("" if merge_lowest[m] else " (merge not lowest)") for m in baselines) or "-")
+              + f" (highway / intersection / merge) | {verdict(ok, len(baselines) == 4, n_min)} |")
     # 3. collisions grow more slowly with CAV count for IntNet
     ns = [n for n in TABLE2_CAVS if t2[("intnet", n)]["n"] and t2[("ic3net", n)]["n"]]
     if len(ns) >= 2:
@@ -999,10 +1034,10 @@ def paper_comparison(results: list[dict], references: dict, args: Args) -> str:
         ok, text = None, "-"
     md.append("| IntNet's collision rate grows more slowly with the CAV count than IC3Net's (Table II) | least-squares "
               "slope of the mean collision % over the CAV counts, IntNet's below IC3Net's, and lower at the largest "
-              f"count | {text} | {verdict(ok, len(ns) == len(TABLE2_CAVS), min((c['n'] for c in t2.values()), default=0))} |")
+              f"count | {text} | {verdict(ok, len(ns) == len(TABLE2_CAVS), fewest_seeds(t2.values()))} |")
     # 4. scheduler halves density at no loss of success
     on, off = t3[True], t3[False]
-    if on["graph_density"]["n"] and off["graph_density"]["n"]:
+    if on["graph_density"]["n"] and off["graph_density"]["n"] and not math.isnan(on["arrival_rate"]["high"]):
         ratio = on["graph_density"]["mean"] / off["graph_density"]["mean"]
         ok = ratio <= 0.5 and on["arrival_rate"]["high"] >= off["arrival_rate"]["mean"]
         text = (f"density {on['graph_density']['mean']:.2f} vs {off['graph_density']['mean']:.2f} (ratio {ratio:.2f}); "
@@ -1011,8 +1046,9 @@ def paper_comparison(results: list[dict], references: dict, args: Args) -> str:
     else:
         ok, text = None, "-"
     md.append("| The scheduler halves graph density at no loss of success (Table III) | density with the scheduler at most "
-              "half of without, and the no-scheduler success inside or below the scheduler's 95% CI | "
-              f"{text} | {verdict(ok, True, min(on['arrival_rate']['n'], off['arrival_rate']['n']))} |")
+              "half of without, and the no-scheduler success inside or below the scheduler's 95% CI (lenient: with "
+              f"three seeds only a large loss shows) | {text} | "
+              f"{verdict(ok, True, fewest_seeds([on['arrival_rate'], off['arrival_rate']]))} |")
     # 5. H = 2 best
     hs = [h for h in FIG8_HORIZONS if f8[h]["n"]]
     if 2 in hs and len(hs) > 1:
@@ -1022,7 +1058,7 @@ def paper_comparison(results: list[dict], references: dict, args: Args) -> str:
     else:
         ok, text = None, "-"
     md.append("| H = 2 is the best prediction horizon (Fig. 8) | H = 2 has the highest mean success of H = 1..6 | "
-              f"{text} | {verdict(ok, len(hs) == len(FIG8_HORIZONS), min((f8[h]['n'] for h in hs), default=0))} |")
+              f"{text} | {verdict(ok, len(hs) == len(FIG8_HORIZONS), fewest_seeds(f8.values()))} |")
     md += ["", "- ours: " + f"{args.episodes} test episodes per run (env seeds {train.EVAL_SEED_OFFSET}+i), mean ± std "
            "(sample std) over seeds, [95% CI] the two-stage bootstrap of evaluate.stratified_bootstrap_ci; the paper: "
            "mean ± std over its three seeds as printed", "- our budget: training episodes of the runs in the cell; the "
@@ -1429,7 +1465,8 @@ def main(argv=None) -> int:
             if not os.path.exists(run["checkpoint"]):
                 print(f"skipping {run['name']}: no checkpoint.pt yet", file=sys.stderr)
                 continue
-            result = {**evaluate_run(run, args), **training_settings(run)}
+            result = evaluate_run(run, args)
+            result = {**result, **training_settings(run, result["trained_episodes"])}
             results.append(result)
             density = "-" if result["graph_density"] is None else f"{result['graph_density']:.2f}"
             print(f"{run['name']}: arrival {result['arrival_rate']:.1f}%  collision {result['collision_rate']:.1f}%  "

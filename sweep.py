@@ -140,10 +140,12 @@ def collect(run: Run, out: str, dest: str, episodes: int) -> str:
     if os.path.exists(log):
         with open(log, errors="replace") as fh:
             commands = [line.split("$ ", 1)[1].strip() for line in fh if line.startswith("$ ")]
-    started_here = bool(commands) and "--resume" not in commands[0]
+    starts = [i for i, c in enumerate(commands) if "--resume" not in c]
+    commands = commands[starts[-1]:] if starts else commands  # a restarted folder: from its last start on
     with open(os.path.join(dst, "commands.txt"), "w") as fh:
-        if not started_here:  # started by hand before the sweep: its settings are the args in config.json
-            fh.write("# started outside sweep.py (its flags are the args in config.json); continued with:\n")
+        if not starts:  # started by hand before the sweep: its settings are the args in config.json
+            fh.write("# started outside sweep.py (its flags are the args in config.json)"
+                     + ("; continued with:\n" if commands else "; no sweep log\n"))
         fh.write("".join(c.replace(sys.executable, "python").replace(HERE + os.sep, "") + "\n" for c in commands))
     return f"collected ({done:,} episodes, {len(commands)} command(s)) -> {dst}"
 
@@ -279,10 +281,11 @@ def main(argv=None) -> int:
     if args.only:
         globs = [g.strip() for g in args.only.split(",") if g.strip()]
         # in the order of the globs, each glob's runs in table order
+        unmatched = [g for g in globs if not any(fnmatch.fnmatchcase(run.name, g) for run in runs)]
+        if unmatched:  # a typo in one glob must not quietly drop its runs
+            parser.error(f"--only: {', '.join(map(repr, unmatched))} matches none of the {len(runs)} run folders of "
+                         f"{' '.join(args.table)} (names look like {runs[0].name}; see --dry-run without --only)")
         matching = list({run.name: run for g in globs for run in runs if fnmatch.fnmatchcase(run.name, g)}.values())
-        if not matching:
-            parser.error(f"--only {args.only!r} matches none of the {len(runs)} run folders of {' '.join(args.table)} "
-                         f"(names look like {runs[0].name}; see --dry-run without --only)")
         runs = matching
     if args.collect:
         for run in runs:

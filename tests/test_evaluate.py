@@ -277,6 +277,8 @@ def test_late_training_arrival_weights_the_last_updates_by_their_episodes():
     # window 5000: the updates that end after episode 6010 - 5000, whole (3000 + 2000 + 10 episodes)
     assert evaluate.late_training_arrival(progress) == pytest.approx((10 * 3000 + 50 * 2000 + 100 * 10) / 5010)
     assert evaluate.late_training_arrival(progress, window=5) == 100.0  # whole updates: the last one alone
+    # a log that ran past the evaluated checkpoint (4000 episodes): the rows after it stay out
+    assert evaluate.late_training_arrival(progress, up_to=4000) == pytest.approx((0 * 1000 + 10 * 3000) / 4000)
     assert evaluate.late_training_arrival(None) is None
 
 
@@ -292,39 +294,86 @@ def test_fig7_moments_entering_and_leaving():
     assert evaluate.communication_moments(episode) == (1, 4)
 
 
-def test_paper_comparison_puts_each_cell_beside_the_paper_and_checks_the_claims(tmp_path):
-    """paper_comparison.md: ours, the paper's value and the difference per cell; each claim's verdict
-    follows its rule (IntNet best, merge hardest, slower collision growth, halved density, H = 2)."""
+def claims_results():
+    """Three seeds of every cell, made so that each of the paper's five claims holds."""
     arrivals = {"nocomm": (60, 60, 10), "ic3net": (55, 70, 20), "commnet": (50, 40, 30), "magic": (70, 75, 60),
                 "intnet": (95, 90, 92)}
     results = [fake_result(sc, m, s, a) for m, rates in arrivals.items() for sc, a in zip(evaluate.PAPER_SCENARIOS, rates)
                for s in (0, 1, 2)]
-    for n, (ours, theirs) in {2: (0, 0), 4: (2, 3), 6: (3, 9), 8: (4, 12), 10: (5, 16)}.items():
+    for n, (ours, theirs) in {2: (0, 0), 6: (3, 9), 8: (4, 12), 10: (5, 16)}.items():  # n = 4: Table I's runs
         results += [{**fake_result("intersection", m, s, 100.0 - c, n_agents=n), "collision_rate": c}
-                    for m, c in (("intnet", ours), ("ic3net", theirs)) for s in (0, 1, 2) if n != 4]  # 4: Table I's runs
+                    for m, c in (("intnet", ours), ("ic3net", theirs)) for s in (0, 1, 2)]
     at4 = {("intnet", 4): {"collision_rate": 2.0, "graph_density": 0.4}, ("ic3net", 4): {"collision_rate": 3.0}}
     results = [{**r, **at4.get((r["method"], r["n_agents"]), {})} if r["scenario"] == "intersection" else r for r in results]
     results += [fake_result("intersection", "intnet", s, 88.0, scheduler=False, density=1.0) for s in (0, 1, 2)]
     results += [fake_result("merge", "intnet", s, 80.0, horizon=h) for h in (1, 3, 4, 5, 6) for s in (0, 1, 2)]
+    return results
+
+
+def claim_verdicts(results, tmp_path):
     evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)))
+    claims = [line for line in (tmp_path / "paper_comparison.md").read_text().splitlines() if "**" in line]
+    assert len(claims) == 5
+    return [line.rsplit("|", 2)[1].strip() for line in claims]
+
+
+def test_paper_comparison_puts_each_cell_beside_the_paper(tmp_path):
+    """paper_comparison.md: ours, our budget, the paper's value as printed and the difference, per cell."""
+    evaluate.make_tables(claims_results(), evaluate.Args(results=str(tmp_path)))
     text = (tmp_path / "paper_comparison.md").read_text()
     row = next(line for line in text.splitlines() if line.startswith("| Highway | IntNet (Ours) |"))
     assert row.startswith("| Highway | IntNet (Ours) | 95.0 ± 0.0 [") and row.endswith("(n=3) | 1k | 97.1 ± 2.6 | -2.1 |")
-    assert "Intersection: IntNet 90.0 vs MAGIC 75.0;" in text
     assert "| 10 | IC3Net | 16.0 ± 0.0 (n=3) | 1k | 15.4 ± 7.4 | +0.6 |" in text  # no per-episode collisions: no CI
-    claims = [line for line in text.splitlines() if line.startswith("| ") and "**" in line]
-    assert len(claims) == 5 and all(line.endswith("| **supported** |") for line in claims), "\n".join(claims)
-    # a baseline above IntNet on the merge (MAGIC's lowest no longer the merge), and the scheduler at 0.6 of the
-    # full graph's density: three claims fail
-    results = [{**r, "arrival_rate": 99.0} if r["method"] == "magic" and r["scenario"] == "merge" else r for r in results]
-    results = [{**r, "graph_density": 0.6} if r["method"] == "intnet" and r["scenario"] == "intersection" and r["scheduler"]
-               else r for r in results]
-    evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)))
-    claims = [line for line in (tmp_path / "paper_comparison.md").read_text().splitlines() if "**" in line]
-    assert [line.endswith("| **not supported** |") for line in claims] == [True, True, False, True, False]
+    assert "| 2 | IntNet (Ours) | 0.0 ± 0.0 (n=3) | 1k | 0.0 ± 0.12 | +0.0 |" in text   # the paper's digits
+    assert "Intersection: IntNet 90.0 vs MAGIC 75.0;" in text
     with open(tmp_path / "paper_comparison.csv") as fh:
-        row = next(r for r in csv.DictReader(fh) if r["cell"] == "magic/merge")
-    assert float(row["difference"]) == pytest.approx(99.0 - 66.1) and row["ours_n_seeds"] == "3"
+        row = next(r for r in csv.DictReader(fh) if r["cell"] == "ic3net/n=8")
+    assert (float(row["paper_mean"]), float(row["paper_std"]), row["ours_n_seeds"]) == (12.3, 5.12, "3")
+    assert float(row["difference"]) == pytest.approx(12.0 - 12.3)
+
+
+def edit(results, change, **want):
+    return [{**r, **change} if all(r.get(k) == v for k, v in want.items()) else r for r in results]
+
+
+@pytest.mark.parametrize("case, breaks", [
+    ("as made", None),
+    ("MAGIC above IntNet at the intersection", 0),
+    ("MAGIC's merge above its intersection", 1),
+    ("IntNet's collisions rise fastest", 2),
+    ("IntNet's collisions at 10 CAVs above IC3Net's", 2),
+    ("the scheduler at 0.6 of the full density", 3),
+    ("the scheduler loses success", 3),
+    ("H = 3 above H = 2", 4),
+])
+def test_each_claim_fails_when_its_rule_does(case, breaks, tmp_path):
+    """One change to the made-up cells breaks one claim, and that claim alone."""
+    r = claims_results()
+    if case == "MAGIC above IntNet at the intersection":
+        r = edit(r, {"arrival_rate": 95.0}, method="magic", scenario="intersection")
+    elif case == "MAGIC's merge above its intersection":
+        r = edit(r, {"arrival_rate": 78.0}, method="magic", scenario="merge")
+    elif case == "IntNet's collisions rise fastest":                # slope 1.6 vs 1.05, yet lower at 10 (15 vs 16)
+        r = edit(r, {"collision_rate": 15.0}, method="intnet", n_agents=10)
+        r = edit(r, {"collision_rate": 10.0}, method="ic3net", n_agents=2)
+    elif case == "IntNet's collisions at 10 CAVs above IC3Net's":   # slope lower, yet higher at 10
+        r = edit(r, {"collision_rate": 20.0}, method="intnet", n_agents=2)
+        r = edit(r, {"collision_rate": 17.0}, method="intnet", n_agents=10)
+    elif case == "the scheduler at 0.6 of the full density":
+        r = edit(r, {"graph_density": 0.6}, method="intnet", scenario="intersection", scheduler=True, n_agents=4)
+    elif case == "the scheduler loses success":                     # 90 [~86, ~94] against 99
+        r = edit(r, {"arrival_rate": 99.0}, method="intnet", scenario="intersection", scheduler=False)
+    elif case == "H = 3 above H = 2":
+        r = edit(r, {"arrival_rate": 95.0}, method="intnet", scenario="merge", horizon=3)
+    expected = ["**supported**"] * 5
+    if breaks is not None:
+        expected[breaks] = "**not supported**"
+    assert claim_verdicts(r, tmp_path) == expected
+
+
+def test_a_tie_with_the_merge_counts_as_the_merge_lowest(tmp_path):
+    r = edit(claims_results(), {"arrival_rate": 10.0}, method="nocomm", scenario="intersection")  # 10 = its merge
+    assert claim_verdicts(r, tmp_path)[1] == "**supported**"
 
 
 def test_paper_comparison_verdicts_are_provisional_or_missing_without_three_seeds(tmp_path):
@@ -333,4 +382,9 @@ def test_paper_comparison_verdicts_are_provisional_or_missing_without_three_seed
     evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)))
     claims = [line for line in (tmp_path / "paper_comparison.md").read_text().splitlines() if "**" in line]
     assert claims[0].endswith("| **supported** (provisional: 1 seed) |")
+    assert claims[1].endswith("| **supported** (provisional: 1 seed) |")   # 50 everywhere: a tie counts
     assert all(line.endswith("| **not measured** |") for line in claims[2:])
+    # a missing cell: the seed count is that of the cells that exist, and the gap is named
+    results = [r for r in results if not (r["method"] == "magic" and r["scenario"] == "merge")]
+    claims = claim_verdicts(results, tmp_path)
+    assert claims[0] == "**supported** (provisional: 1 seed, some cells missing)"
