@@ -84,7 +84,8 @@ class Args:
     workers: int = 0
     """evaluation worker processes (0 = one per CPU core; 1 = in this process)"""
     only: Optional[str] = None
-    """evaluate only runs whose folder name matches this glob (e.g. 'intersection__*')"""
+    """evaluate only runs whose folder name matches one of these comma-separated globs (e.g. 'intersection__*' or
+    'merge__*,*__intnet__0')"""
     force: bool = False
     """re-evaluate even when a cached evaluation of the same checkpoint exists"""
     plots_only: bool = False
@@ -188,14 +189,16 @@ def parse_args(argv=None) -> Args:
 # 1. Runs
 # ----------------------------------------------------------------------------------------------
 def find_runs(roots: str, only: Optional[str] = None) -> list[dict]:
-    """Every run folder (holding config.json) under the comma-separated roots."""
+    """Every run folder (holding config.json) under the comma-separated roots whose name matches one of
+    the comma-separated globs `only` (all without)."""
+    globs = [g.strip() for g in only.split(",") if g.strip()] if only else []
     runs = []
     for root in roots.split(","):
         candidates = [root] if os.path.exists(os.path.join(root, "config.json")) else [
             os.path.join(root, d) for d in sorted(os.listdir(root))]
         for path in candidates:
             cfg_path = os.path.join(path, "config.json")
-            if not os.path.isfile(cfg_path) or (only and not fnmatch.fnmatch(os.path.basename(path), only)):
+            if not os.path.isfile(cfg_path) or (globs and not any(fnmatch.fnmatch(os.path.basename(path), g) for g in globs)):
                 continue
             with open(cfg_path) as fh:
                 config = json.load(fh)

@@ -388,3 +388,12 @@ def test_paper_comparison_verdicts_are_provisional_or_missing_without_three_seed
     results = [r for r in results if not (r["method"] == "magic" and r["scenario"] == "merge")]
     claims = claim_verdicts(results, tmp_path)
     assert claims[0] == "**supported** (provisional: 1 seed, some cells missing)"
+
+
+def test_find_runs_keeps_folders_matching_any_of_the_globs(tmp_path):
+    for name in ("merge__intnet__0", "merge__nocomm__0", "highway__intnet__1", "intersection__magic__0"):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.json").write_text("{}")
+    names = lambda only: [r["name"] for r in evaluate.find_runs(str(tmp_path), only)]  # noqa: E731
+    assert names("merge__*,*__intnet__1") == ["highway__intnet__1", "merge__intnet__0", "merge__nocomm__0"]
+    assert names("intersection__*") == ["intersection__magic__0"] and len(names(None)) == 4
