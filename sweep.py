@@ -34,8 +34,9 @@ periodic checkpoint (every 500 episodes by default), losing at most those episod
 
 Then `python evaluate.py --runs <out>` fills the tables from the run folders. `--collect DIR` (run
 nothing) copies every finished run's small files (config.json, progress.csv, the final checkpoint.pt
-and commands.txt: the train.py commands the sweep ran, from its log) into DIR/<run>/, the folder
-set this repository commits (results/runs); TensorBoard events and progress bars stay behind.
+and commands.txt: the train.py commands the sweep ran, from its log; evaluate.py's cached
+evaluations, eval_*.json, when there are any) into DIR/<run>/, the folder set this repository
+commits (results/runs); TensorBoard events and progress bars stay behind.
 """
 
 from __future__ import annotations
@@ -133,7 +134,8 @@ def collect(run: Run, out: str, dest: str, episodes: int) -> str:
     if done < episodes:
         return f"not finished ({done:,} of {episodes:,} episodes): not collected"
     os.makedirs(dst, exist_ok=True)
-    for name in COLLECTED:
+    cached = [n for n in sorted(os.listdir(src)) if fnmatch.fnmatch(n, "eval_*.json")]  # evaluate.py's caches
+    for name in COLLECTED + tuple(cached):
         shutil.copy2(os.path.join(src, name), os.path.join(dst, name))
     log = os.path.join(out, run.name + ".log")
     commands = []

@@ -81,10 +81,12 @@ def test_sweep_starts_skips_and_resumes_runs(tmp_path):
     assert all(sweep.episodes_done(str(out / n)) >= budget for n in done)
     # --collect: the finished runs' small files and the exact commands, nothing else; unfinished runs stay out
     dest = tmp_path / "collected"
+    (out / "intersection__intnet-nosched__0" / "eval_sampled_3.json").write_text("{}")  # evaluate.py's cache goes too
     got = sweep_cmd("table3", "--seeds", "0", "--episodes", str(budget), "--out", str(out), "--collect", str(dest))
     assert got.returncode == 0 and got.stdout.count("collected (") == 2, got.stdout + got.stderr
     run = dest / "intersection__intnet-nosched__0"
-    assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt", "commands.txt", "config.json", "progress.csv"]
+    assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt", "commands.txt", "config.json", "eval_sampled_3.json",
+                                                      "progress.csv"]
     commands = (run / "commands.txt").read_text().splitlines()
     assert commands[0].startswith("python train.py --scenario intersection --method intnet --no-scheduler --seed 0 ")
     assert commands[1] == f"python train.py --resume {out / run.name} --episodes {budget}" and len(commands) == 2
