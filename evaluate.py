@@ -907,8 +907,8 @@ def measured(runs: list[dict], metric: str, digits: int = 1) -> dict:
     mean, std, n = aggregate([r.get(metric) for r in runs])
     low, high = runs_ci([runs], metric) if runs else (float("nan"), float("nan"))
     budgets = sorted({r["trained_episodes"] for r in runs})
-    budget = "-" if not budgets else (f"{budgets[0] / 1000:.0f}k" if budgets[0] == budgets[-1] or len(budgets) == 1
-                                      else f"{budgets[0] / 1000:.0f}k-{budgets[-1] / 1000:.0f}k")
+    low_k, high_k = (f"{budgets[0] / 1000:.0f}k", f"{budgets[-1] / 1000:.0f}k") if budgets else ("-", "-")
+    budget = low_k if low_k == high_k else f"{low_k}-{high_k}"
     return {"mean": mean, "std": std, "low": low, "high": high, "n": n, "budget": budget,
             "text": stat_cell(runs, metric, digits)}
 
