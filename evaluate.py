@@ -224,8 +224,7 @@ def late_training_arrival(progress: Optional[dict], window: int = LATE_WINDOW,
     a policy that still moves shows it as a gap between the two. None without a progress.csv."""
     if progress is None:
         return None
-    episodes = progress["episodes"]
-    per_update = np.diff(np.concatenate([[0.0], episodes]))
+    episodes, per_update = progress["episodes"], episodes_per_update(progress)
     end = episodes[-1] if up_to is None else up_to
     late = (episodes > end - window) & (episodes <= end)
     if not late.any():
@@ -488,7 +487,10 @@ def aggregate(values: list[float]) -> tuple[float, float, int]:
 
 def cell(values: list[float], digits: int = 1, ci: Optional[tuple] = None) -> str:
     """'mean ± std (n=seeds)', with ' [low, high]' (the bootstrap 95% CI) when `ci` is given and finite."""
-    mean, std, n = aggregate(values)
+    return cell_text(*aggregate(values), digits=digits, ci=ci)
+
+
+def cell_text(mean: float, std: float, n: int, digits: int = 1, ci: Optional[tuple] = None) -> str:
     if n == 0:
         return "-"
     text = f"{mean:.{digits}f}" + (f" ± {std:.{digits}f}" if n > 1 else "")
@@ -571,9 +573,9 @@ def runs_ci(strata_runs: list[list[dict]], metric: str) -> tuple[float, float]:
     return stratified_bootstrap_ci(strata)
 
 
-def stat_cell(runs: list[dict], metric: str, digits: int = 1) -> str:
-    """cell() of runs' metric with its bootstrap 95% CI when the metric has per-episode values."""
-    return cell([r.get(metric) for r in runs], digits, runs_ci([runs], metric) if runs else None)
+def stat_text(stat: dict, digits: int = 1) -> str:
+    """A stat_row as the tables print it: mean ± std [CI] (n=seeds); no CI without per-episode values."""
+    return cell_text(stat["mean"], stat["std"], stat["n_seeds"], digits, (stat["ci95_low"], stat["ci95_high"]))
 
 
 def select(results: list[dict], **want) -> list[dict]:
@@ -729,8 +731,9 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
             used += runs
             floor = best_constant(references.get((sc, default_n(sc)), {}))
             beats = beats_floor(runs, floor[1] if floor else None)
-            row.append(stat_cell(runs, "arrival_rate") + (" †" if beats is False else ""))
-            csv_rows.append({**stat_row({"method": method, "scenario": sc}, runs, "arrival_rate"), "beats_best_constant": beats})
+            stat = {**stat_row({"method": method, "scenario": sc}, runs, "arrival_rate"), "beats_best_constant": beats}
+            row.append(stat_text(stat) + (" †" if beats is False else ""))
+            csv_rows.append(stat)
             if not runs:
                 missing.append(f"{method}/{sc}")
             if beats is False:
@@ -741,10 +744,9 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
             means = [aggregate([r["arrival_rate"] for r in runs])[0] for runs in strata]
             low, high = runs_ci(strata, "arrival_rate")
             row.append(f"{np.mean(means):.1f}" + ("" if math.isnan(low) else f" [{low:.1f}, {high:.1f}]"))
-            csv_rows.append({"method": method, "scenario": "mean:" + "+".join(PAPER_SCENARIOS), "metric": "arrival_rate",
-                             "mean": float(np.mean(means)), "std": float("nan"), "ci95_low": low, "ci95_high": high,
-                             "n_seeds": min(len(runs) for runs in strata), "seeds": "", "trained_episodes": "",
-                             "beats_best_constant": None})
+            csv_rows.append({**stat_row({"method": method, "scenario": "mean:" + "+".join(PAPER_SCENARIOS)}, [], "arrival_rate"),
+                             "mean": float(np.mean(means)), "ci95_low": low, "ci95_high": high,
+                             "n_seeds": min(len(runs) for runs in strata), "beats_best_constant": None})
         else:
             row.append("-")
         rows.append(row)
@@ -780,8 +782,9 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
         for method in ("intnet", "ic3net"):
             runs = select(results, scenario="intersection", method=method, n_agents=n, horizon=2, scheduler=True)
             used += runs
-            row.append(stat_cell(runs, "collision_rate"))
-            csv_rows.append(stat_row({"n_cavs": n, "method": method}, runs, "collision_rate"))
+            stat = stat_row({"n_cavs": n, "method": method}, runs, "collision_rate")
+            row.append(stat_text(stat))
+            csv_rows.append(stat)
             if not runs:
                 missing.append(f"{method}/n={n}")
         for name in ref_names:
@@ -803,10 +806,10 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
         runs = select(results, scenario="intersection", method="intnet", n_agents=default_n("intersection"),
                       horizon=2, scheduler=sched)
         used += runs
-        rows.append([label, stat_cell(runs, "graph_density", 2), cell([r.get("payload_bytes") for r in runs], 0),
-                     cell([r.get("fleet_bytes_per_step") for r in runs], 0), stat_cell(runs, "arrival_rate")])
-        for metric in ("graph_density", "payload_bytes", "fleet_bytes_per_step", "arrival_rate"):
-            csv_rows.append(stat_row({"setting": label}, runs, metric))
+        columns = (("graph_density", 2), ("payload_bytes", 0), ("fleet_bytes_per_step", 0), ("arrival_rate", 1))
+        stats = [stat_row({"setting": label}, runs, metric) for metric, _ in columns]
+        rows.append([label] + [stat_text(stat, digits) for stat, (_, digits) in zip(stats, columns)])
+        csv_rows += stats
         if not runs:
             missing.append(label)
     out.append(write_table(os.path.join(args.results, "table3_scheduler"),
@@ -824,8 +827,9 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
     for h in FIG8_HORIZONS:
         runs = select(results, scenario="merge", method="intnet", n_agents=default_n("merge"), horizon=h, scheduler=True)
         used += runs
-        rows.append([str(h), stat_cell(runs, "arrival_rate")])
-        csv_rows.append(stat_row({"horizon": h}, runs, "arrival_rate"))
+        stat = stat_row({"horizon": h}, runs, "arrival_rate")
+        rows.append([str(h), stat_text(stat)])
+        csv_rows.append(stat)
         if not runs:
             missing.append(f"H={h}")
     out.append(write_table(os.path.join(args.results, "fig8_horizon"), "Fig. 8: test success rate (%) vs horizon H (lane merging)",
@@ -904,13 +908,12 @@ def paper_value(printed: str) -> tuple[float, float]:
 
 def measured(runs: list[dict], metric: str, digits: int = 1) -> dict:
     """Our cell: mean, std, CI, n, budgets, and its text as the tables print it."""
-    mean, std, n = aggregate([r.get(metric) for r in runs])
-    low, high = runs_ci([runs], metric) if runs else (float("nan"), float("nan"))
+    stat = stat_row({}, runs, metric)
     budgets = sorted({r["trained_episodes"] for r in runs})
     low_k, high_k = (f"{budgets[0] / 1000:.0f}k", f"{budgets[-1] / 1000:.0f}k") if budgets else ("-", "-")
     budget = low_k if low_k == high_k else f"{low_k}-{high_k}"
-    return {"mean": mean, "std": std, "low": low, "high": high, "n": n, "budget": budget,
-            "text": stat_cell(runs, metric, digits)}
+    return {"mean": stat["mean"], "std": stat["std"], "low": stat["ci95_low"], "high": stat["ci95_high"],
+            "n": stat["n_seeds"], "budget": budget, "text": stat_text(stat, digits)}
 
 
 def difference(ours: dict, paper: str, digits: int = 1) -> str:
@@ -1092,10 +1095,14 @@ def read_progress(run: dict) -> Optional[dict]:
                                                                  "collision_rate")}
 
 
+def episodes_per_update(progress: dict) -> np.ndarray:
+    """Episodes each update of progress.csv ended (its episodes column is cumulative)."""
+    return np.diff(np.concatenate([[0.0], progress["episodes"]]))
+
+
 def smoothed_curve(progress: dict, metric: str, window: int, grid: np.ndarray) -> np.ndarray:
     """Moving average of a per-update metric over ~`window` episodes, sampled on `grid` episodes."""
-    episodes = progress["episodes"]
-    per_update = np.diff(np.concatenate([[0.0], episodes]))  # episodes in each update
+    episodes, per_update = progress["episodes"], episodes_per_update(progress)
     weighted = np.cumsum(progress[metric] * per_update)
     count = np.cumsum(per_update)
     lo = np.searchsorted(count, count - window, side="left")  # first update inside the window
