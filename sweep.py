@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import fnmatch
+import functools
 import os
 import shlex
 import shutil
@@ -67,9 +68,9 @@ class Run:
 
     flags: tuple
 
-    @property
+    @functools.cached_property
     def name(self) -> str:
-        """train.py's default run folder name for these flags (train.default_run_name)."""
+        """train.py's default run folder name for these flags (train.default_run_name); parsed once per run."""
         import env
         import train
 
@@ -287,8 +288,7 @@ def main(argv=None) -> int:
         if unmatched:  # a typo in one glob must not quietly drop its runs
             parser.error(f"--only: {', '.join(map(repr, unmatched))} matches none of the {len(runs)} run folders of "
                          f"{' '.join(args.table)} (names look like {runs[0].name}; see --dry-run without --only)")
-        matching = list({run.name: run for g in globs for run in runs if fnmatch.fnmatchcase(run.name, g)}.values())
-        runs = matching
+        runs = list({run.name: run for g in globs for run in runs if fnmatch.fnmatchcase(run.name, g)}.values())
     if args.collect:
         for run in runs:
             print(f"{run.name:34s} {collect(run, args.out, os.path.abspath(args.collect), args.episodes)}")
