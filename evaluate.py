@@ -812,6 +812,11 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
         csv_rows += stats
         if not runs:
             missing.append(label)
+    refs = references.get(("intersection", default_n("intersection")), {})  # floor and ceiling, same test seeds
+    floor = best_constant(refs)
+    for name in ([floor[0]] if floor else []) + (["rule"] if "rule" in refs else []):
+        rows.append([REFERENCE_LABEL[name], "-", "-", "-", f"{refs[name]['arrival_rate']:.1f}"])
+        csv_rows.append(stat_row({"setting": name}, [refs[name]], "arrival_rate"))
     out.append(write_table(os.path.join(args.results, "table3_scheduler"),
                            "Table III: effect of the communication scheduler (IntNet, intersection)",
                            ["", "Graph Density", "Bytes / agent / step", "Fleet bytes / step", "Success rate (%)"], rows, csv_rows,
@@ -820,7 +825,8 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
                             "bytes / agent / step: the payload one agent sends per step in every round, its imagined "
                             "steps' rounds included (float32, channel.py); fleet bytes / step: one packet per directed "
                             "link of the learned graph, summed over rounds, mean over steps and episodes",
-                            budget_note(used), "missing runs: " + (", ".join(missing) or "none")]))
+                            budget_note(used), "missing runs: " + (", ".join(missing) or "none"),
+                            REFERENCE_NOTE + "; here the intersection's best constant action (by arrival) and the rule"]))
 
     # Fig. 8: success vs horizon H (IntNet, lane merging).
     rows, csv_rows, missing, used = [], [], [], []

@@ -397,3 +397,13 @@ def test_find_runs_keeps_folders_matching_any_of_the_globs(tmp_path):
     names = lambda only: [r["name"] for r in evaluate.find_runs(str(tmp_path), only)]  # noqa: E731
     assert names("merge__*,*__intnet__1") == ["highway__intnet__1", "merge__intnet__0", "merge__nocomm__0"]
     assert names("intersection__*") == ["intersection__magic__0"] and len(names(None)) == 4
+
+
+def test_table3_carries_the_intersections_best_constant_and_the_rule(tmp_path):
+    refs = {("intersection", 4): {"constant:IDLE": fake_reference("constant:IDLE", 31.0, "intersection"),
+                                  "constant:FASTER": fake_reference("constant:FASTER", 22.0, "intersection"),
+                                  "rule": fake_reference("rule", 99.0, "intersection")}}
+    evaluate.make_tables([fake_result("intersection", "intnet", 0, 70.0)], evaluate.Args(results=str(tmp_path)), refs)
+    table3 = (tmp_path / "table3_scheduler.md").read_text()
+    assert "| *always IDLE* | - | - | - | 31.0 |" in table3 and "| *rule (privileged)* | - | - | - | 99.0 |" in table3
+    assert "always FASTER" not in table3
