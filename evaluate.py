@@ -106,6 +106,9 @@ class Args:
     """add the reference rows (each constant action, uniform random, the privileged rule policy of
     policies.py) to Tables I and II, evaluated on the same test seeds (cached under --results);
     --no-references skips them"""
+    mixed_learners: bool = False
+    """allow one table cell to hold runs trained with different learner settings (a comparison of settings,
+    as results/candidates: read its runs.csv, not the cell tables); default: refuse such a set of runs"""
     method: Optional[str] = None
     """evaluate one reference policy only (constant:<ACTION> | random | rule) on --scenario and
     print its metrics, instead of the runs"""
@@ -249,6 +252,37 @@ def run_key(run: dict) -> dict:
     return {"scenario": a["scenario"], "method": a["method"], "seed": a["seed"], "n_agents": n,
             "horizon": a["horizon"], "scheduler": not a["no_scheduler"], "env_version": a.get("env_version", "v1"),
             "train_channel": train.trained_channel(a)}
+
+
+def check_one_learner_per_cell(runs: list[dict], allow: bool = False) -> None:
+    """Refuse a set of runs in which one table cell (scenario, method, CAVs, H, scheduler, env version,
+    training channel) would average runs trained with different learner settings (TRAINING_FIELDS,
+    the optimizer and --table-v, e.g. a -lrlinear run beside constant-lr ones): run_key does not
+    separate them, so the cell's mean would silently mix two experiments. Each setting belongs in
+    its own --runs folder (as results/lr_linear), or is picked out with --only. allow
+    (--mixed-learners): print the mix instead, for a folder that compares settings run by run."""
+    cells: dict = {}
+    for run in runs:
+        key = run_key(run)
+        cell = tuple((k, v) for k, v in key.items() if k != "seed")
+        a = train.saved_args(run["config"]["args"])
+        learner = tuple((f, getattr(a, f)) for f in TRAINING_FIELDS + ("optimizer", "table_v"))
+        cells.setdefault(cell, {}).setdefault(learner, []).append(run["name"])
+    for cell, by_learner in cells.items():
+        if len(by_learner) > 1:
+            settings = list(by_learner)
+            differ = [f for i, (f, _) in enumerate(settings[0]) if len({s[i][1] for s in settings}) > 1]
+            groups = "; ".join(f"{', '.join(names)} ({', '.join(f'{f}={dict(s)[f]}' for f in differ)})"
+                               for s, names in by_learner.items())
+            message = (f"one table cell ({dict(cell)['scenario']} {dict(cell)['method']}) mixes runs trained with "
+                       f"different learner settings: {groups}.")
+            if allow:
+                print(f"evaluate.py: --mixed-learners: {message} Its table cells average them; runs.csv lists them "
+                      f"one by one.", file=sys.stderr)
+                continue
+            raise SystemExit(f"evaluate.py: {message} A cell averages one experiment: put each setting's runs in "
+                             f"its own --runs folder, pick them with --only, or pass --mixed-learners to compare "
+                             f"them run by run (runs.csv).")
 
 
 def default_n(scenario: str) -> int:
@@ -1451,6 +1485,7 @@ def main(argv=None) -> int:
               f"{r['discounted_team_return']:.3f}  ({r['episodes']} episodes)")
         return 0
     runs = find_runs(args.runs, args.only)
+    check_one_learner_per_cell(runs, args.mixed_learners)
     if not runs:
         print(f"evaluate.py: no run folders (config.json) under {args.runs}", file=sys.stderr)
     if args.channel_sweep:  # the robustness figure only; the tables are not rewritten

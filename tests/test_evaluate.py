@@ -407,3 +407,28 @@ def test_table3_carries_the_intersections_best_constant_and_the_rule(tmp_path):
     table3 = (tmp_path / "table3_scheduler.md").read_text()
     assert "| *always IDLE* | - | - | - | 31.0 |" in table3 and "| *rule (privileged)* | - | - | - | 99.0 |" in table3
     assert "always FASTER" not in table3
+
+
+def fake_run_folder(root, name, **args):
+    import dataclasses
+
+    a = dataclasses.asdict(train.Args(**args))
+    (root / name).mkdir()
+    (root / name / "config.json").write_text(json.dumps({"args": a, "n_agents": 4}))
+
+
+def test_a_table_cell_refuses_runs_of_different_learner_settings(tmp_path, capsys):
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    fake_run_folder(runs, "merge__nocomm__0", scenario="merge", method="nocomm", seed=0)
+    fake_run_folder(runs, "merge__nocomm-lrlinear__1", scenario="merge", method="nocomm", seed=1, lr_schedule="linear")
+    fake_run_folder(runs, "merge__intnet__0", scenario="merge", method="intnet", seed=0, lr=1e-4)  # a cell of its own
+    with pytest.raises(SystemExit) as refused:
+        evaluate.main(["--runs", str(runs), "--results", str(tmp_path / "out"), "--no-references"])
+    message = str(refused.value)
+    assert "(merge nocomm)" in message and "merge__nocomm__0 (lr_schedule=constant)" in message
+    assert "merge__nocomm-lrlinear__1 (lr_schedule=linear)" in message and "merge__intnet__0" not in message
+    found = evaluate.find_runs(str(runs))
+    evaluate.check_one_learner_per_cell(found, allow=True)   # --mixed-learners: named, not refused
+    assert "mixes runs trained with different learner settings" in capsys.readouterr().err
+    evaluate.check_one_learner_per_cell([r for r in found if "lrlinear" not in r["name"]])  # one setting per cell: fine
