@@ -4,6 +4,7 @@
     python bench.py lidar   # one LiDAR pass: vectorised vs highway-env's LidarObservation, same state
     python bench.py model   # IntNet forward+backward agent-steps/s on a 200-step rollout batch
     python bench.py train   # training env steps/s (learning included), engine vs highway-env backend
+    python bench.py compile # train.py --compile vs eager, IntNet, continued from one checkpoint
     python bench.py engine  # engine.py vs env.py env steps/s per core, random actions, B = 256
     python bench.py parity  # engine.py vs env.py step by step: 200 episodes per scenario and policy
 
@@ -243,6 +244,51 @@ def bench_train(episodes: int, repeats: int, scenario: str = "highway") -> None:
             print(f"  {method:<7} engine / highway-env: {rates['engine'] / rates['highway-env']:.1f}x")
 
 
+# --------------------------------------------------------------------------------- compile
+def bench_compile(episodes: int, scenario: str = "merge", method: str = "intnet", warm: int = 500) -> None:
+    """train.py with and without --compile, from the same checkpoint, on the same episodes.
+
+    Trains `warm` episodes eagerly, copies the run folder, and continues the two copies for
+    `episodes` more: one eager, one with --compile (its first update after the resume, which
+    holds the compilation, is left out, and timed apart). Both continue from one policy on the
+    same episode seeds, so they play nearly the same steps; each prints the median over its
+    updates of the env steps/s (learning included) and its overall rate. One torch thread
+    (--learner-threads 1, as the sweep's runs).
+    """
+    import csv
+    import shutil
+    import subprocess
+    import tempfile
+
+    import train
+
+    base = [sys.executable, "train.py", "--learner-threads", "1", "--no-tensorboard"]
+    print(f"train.py --scenario {scenario} --method {method}: eager vs --compile, {episodes} episodes each, "
+          f"continued from one {warm}-episode checkpoint; env steps/s, learning included")
+    with tempfile.TemporaryDirectory() as tmp:
+        subprocess.run(base + ["--scenario", scenario, "--method", method, "--episodes", str(warm), "--out", tmp,
+                               "--run-name", "eager"], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        with open(f"{tmp}/eager/progress.csv") as fh:
+            warm_updates = len(list(csv.DictReader(fh)))
+        shutil.copytree(f"{tmp}/eager", f"{tmp}/compiled")
+        rates = {}
+        for name, flags in (("eager", []), ("compiled", ["--compile"])):
+            start = time.perf_counter()
+            subprocess.run(base + ["--resume", f"{tmp}/{name}", "--episodes", str(warm + episodes)] + flags,
+                           check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            total = time.perf_counter() - start
+            with open(f"{tmp}/{name}/progress.csv") as fh:
+                rows = list(csv.DictReader(fh))[warm_updates:]
+            first_s = float(rows[0]["collect_s"]) + float(rows[0]["learn_s"])
+            per_update = [float(r["env_steps_per_s"]) for r in rows[1:]]
+            stats = train.throughput(f"{tmp}/{name}/progress.csv", skip_updates=warm_updates + 1)
+            rates[name] = statistics.median(per_update)
+            print(f"  {name:<9} median {rates[name]:7.1f} env steps/s over {len(per_update)} updates "
+                  f"(overall {stats['env_steps_per_s']:.1f}); first update {first_s:.1f} s; process {total:.0f} s",
+                  flush=True)
+        print(f"  compiled / eager: {rates['compiled'] / rates['eager']:.2f}x (medians of this run)")
+
+
 # ---------------------------------------------------------------------------------- engine
 def bench_engine(n_steps: int, repeats: int, n_envs: int = 256) -> None:
     """Env steps/s of engine.py (B envs in one process, one core) against env.py (one env), both
@@ -302,11 +348,13 @@ def bench_parity(episodes: int, scenarios=None, policy_names=None) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=["env", "lidar", "model", "train", "engine", "parity"], help="what to benchmark")
+    parser.add_argument("what", choices=["env", "lidar", "model", "train", "compile", "engine", "parity"], help="what to benchmark")
     parser.add_argument("--repeats", type=int, default=5, help="repeats; the median is printed")
     parser.add_argument("--steps", type=int, default=300, help="env steps (env) or states (lidar) per repeat")
     parser.add_argument("--episodes", type=int, default=1200, help="training episodes per repeat (train), "
-                        "episodes per scenario and policy (parity, default 200)")
+                        "per variant (compile), episodes per scenario and policy (parity, default 200)")
+    parser.add_argument("--scenario", default="merge", help="scenario of compile (default: merge)")
+    parser.add_argument("--method", default="intnet", help="method of compile (default: intnet)")
     args = parser.parse_args()
     if args.repeats < 1 or args.steps < 1 or args.episodes < 1:
         parser.error("--repeats, --steps and --episodes must be positive integers")
@@ -318,6 +366,8 @@ def main() -> None:
         bench_model(args.repeats)
     elif args.what == "train":
         bench_train(args.episodes, args.repeats)
+    elif args.what == "compile":
+        bench_compile(args.episodes, args.scenario, args.method)
     elif args.what == "engine":
         bench_engine(args.steps, args.repeats)
     elif args.what == "parity":

@@ -108,20 +108,22 @@ def episodes_done(run_dir: str) -> int:
     return int(train.load_checkpoint(path)["episodes"])
 
 
-def command(run: Run, out: str, episodes: int) -> tuple[list[str], str]:
+def command(run: Run, out: str, episodes: int, compile: bool = False) -> tuple[list[str], str]:
     """(train.py argv, what it does) for a run: start it, continue it, or nothing when it is done.
     A folder without a checkpoint (a run killed before its first one) is started afresh: train.py
-    only refuses folders that hold a checkpoint."""
+    only refuses folders that hold a checkpoint. compile: --compile on either command (train.py's
+    torch.compile, a property of the process, not of the run: the folder name stays)."""
     run_dir = os.path.join(out, run.name)
     done = episodes_done(run_dir)
+    speed = ["--compile"] if compile else []
     if done >= episodes:
         return [], f"done ({done:,} episodes)"
     if done > 0:
-        return ([sys.executable, "train.py", "--resume", run_dir, "--episodes", str(episodes)],
+        return ([sys.executable, "train.py", "--resume", run_dir, "--episodes", str(episodes), *speed],
                 f"resume at {done:,} -> {episodes:,} episodes")
     what = "restart (no checkpoint yet)" if os.path.exists(run_dir) else "start"
     return ([sys.executable, "train.py", *run.flags, "--episodes", str(episodes), "--out", out,
-             "--learner-threads", "1"], f"{what} -> {episodes:,} episodes")
+             "--learner-threads", "1", *speed], f"{what} -> {episodes:,} episodes")
 
 
 COLLECTED = ("config.json", "progress.csv", "checkpoint.pt")
@@ -243,6 +245,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--collect", default=None, metavar="DIR",
                         help="run nothing: copy each finished run's config.json, progress.csv, checkpoint.pt and "
                              "commands.txt into DIR/<run> (e.g. results/runs, the folders this repository commits)")
+    parser.add_argument("--compile", action="store_true",
+                        help="pass --compile (torch.compile of the model) to every train.py command, starts and "
+                             "resumes: faster IntNet runs after a compile of a minute or two per process; not part "
+                             "of a run or its folder name")
     parser.add_argument("--train-flags", default="",
                         help="extra train.py flags for runs that start, one string (write a single flag as "
                              "--train-flags=--table-v; several: --train-flags '--backend highway-env --table-v')")
@@ -296,7 +302,7 @@ def main(argv=None) -> int:
     os.makedirs(args.out, exist_ok=True)
     todo = []
     for run in runs:
-        argv, what = command(run, args.out, args.episodes)
+        argv, what = command(run, args.out, args.episodes, args.compile)
         print(f"{run.name:34s} {what}" + (f"\n    {shlex.join(argv[1:])}" if args.dry_run and argv else ""))
         if argv:
             todo.append((run.name, argv, os.path.join(args.out, run.name + ".log")))

@@ -152,6 +152,11 @@ class Args:
     learner_threads: int = 0
     """torch threads of the training process (0 = one per core: the lockstep batch of B*N agents runs
     about 1.1x faster on 2 threads than on 1; the engine itself uses one core)"""
+    compile: bool = False
+    """torch.compile the model's forward (PyTorch's inductor: about 1.5x faster IntNet updates on this
+    project's CPUs, bench.py compile, after a compile of a minute or two at each start and resume).
+    The same equations; float rounding differs, so a compiled run is not bit-identical to an
+    eager run of the same seed. Given per process, not saved: a --resume compiles only with --compile"""
     checkpoint_every: int = 500
     """write runs/.../checkpoint.pt every this many episodes (and always at the end)"""
     run_name: Optional[str] = None
@@ -848,13 +853,14 @@ class _StopRequest:
 # Main loop.
 # ----------------------------------------------------------------------------------------------
 def resolve_resume(args: Args, explicit: set) -> tuple[Args, dict]:
-    """Continue a run: its saved config wins; only --episodes (the budget) may change."""
+    """Continue a run: its saved config wins; only --episodes (the budget) may change, and --compile
+    (speed, not the equations) is this process's own."""
     ckpt = load_checkpoint(args.resume)
     saved = saved_args(ckpt["config"])
-    for name in sorted(explicit - {"resume", "episodes"}):
+    for name in sorted(explicit - {"resume", "episodes", "compile"}):
         if getattr(args, name) != getattr(saved, name):
             raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)} conflicts with the "
-                             f"resumed run's value {getattr(saved, name)}; only --episodes may change on --resume")
+                             f"resumed run's value {getattr(saved, name)}; only --episodes (and --compile, given per process) may change on --resume")
     if ("episodes" in explicit and saved.lr_schedule != "constant" and args.episodes > saved.episodes
             and ckpt["episodes"] >= saved.episodes):
         raise ValueError(f"{args.resume} finished its {saved.lr_schedule} lr schedule at {saved.episodes} episodes "
@@ -862,6 +868,7 @@ def resolve_resume(args: Args, explicit: set) -> tuple[Args, dict]:
                          f"--episodes {args.episodes} instead")
     if "episodes" in explicit:
         saved.episodes = args.episodes
+    saved.compile = args.compile  # how this process runs, not a property of the run
     saved.resume = args.resume
     return saved, ckpt
 
@@ -919,6 +926,14 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
     envs = make_envs(args)  # the B streams; every update starts each one at a fresh episode
     progress = dict(episodes=0, updates=0, env_steps=0, wall_s=0.0, episodes_started=0, stream_episodes=None,
                     lr_anchor=None)
+    if args.compile:  # the module's own forward, compiled: its parameters and state_dict stay as they are
+        from torch._inductor import config as inductor_config
+
+        # Random draws (actions, Gumbel noise) from torch's global generator as in eager mode, never from
+        # inductor's own: a compiled run samples what the eager one samples, up to float rounding (today's
+        # multinomial and exponential_ fall back to eager anyway; this keeps it so if inductor changes).
+        inductor_config.fallback_random = True
+        model.forward = torch.compile(model.forward)
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         optimizer.load_state_dict(ckpt["optimizer"])

@@ -52,6 +52,18 @@ def test_extra_flags_are_part_of_the_run_and_its_folder(tmp_path):
     assert argv[2:] == list(run.flags) + ["--episodes", "100", "--out", str(tmp_path), "--learner-threads", "1"]
 
 
+def test_compile_goes_on_every_command_and_not_into_the_folder_name(tmp_path):
+    run = sweep.Run(("--scenario", "merge", "--method", "intnet", "--seed", "0"))
+    start, _ = sweep.command(run, str(tmp_path), 100, compile=True)
+    assert start[-1] == "--compile" and run.name == "merge__intnet__0"
+    assert train.main(["--scenario", "merge", "--method", "nocomm", "--episodes", "4", "--batch-size", "10", "--streams",
+                       "2", "--no-tensorboard", "--out", str(tmp_path), "--run-name", run.name]) == 0  # a checkpoint
+    resume, what = sweep.command(run, str(tmp_path), 100, compile=True)
+    assert what.startswith("resume at") and resume[2:] == ["--resume", str(tmp_path / run.name), "--episodes", "100",
+                                                           "--compile"]
+    assert "--compile" not in sweep.command(run, str(tmp_path), 100)[0]
+
+
 def sweep_cmd(*flags):
     return subprocess.run([sys.executable, "sweep.py", *flags], cwd=ROOT, capture_output=True, text=True, timeout=400)
 

@@ -8,6 +8,7 @@ import csv
 import json
 import os
 import signal
+import shutil
 import subprocess
 import sys
 import time
@@ -123,6 +124,29 @@ def test_resume_continues_exactly_and_same_seed_same_run(short_run, tmp_path):
     assert read_rows(short_run) == read_rows(fresh_dir)  # same updates, same losses, same metrics
     assert same_params(params(short_run), params(fresh_dir))
     assert train.load_checkpoint(str(short_run))["episodes"] == train.load_checkpoint(str(fresh_dir))["episodes"] >= 8
+
+
+def test_compiled_resume_continues_the_same_run_up_to_float_rounding(tmp_path):
+    """--compile (torch.compile of the model's forward) changes speed, not the equations nor the
+    random draws: resumed from one checkpoint, the compiled and the eager run log the same updates
+    (losses to float rounding, the same episodes) and end at the same parameters; a resume may
+    switch it on, and the checkpoint's parameter names stay the module's."""
+    first = run_train(*TINY, "--episodes", "4", "--out", str(tmp_path))
+    assert first.returncode == 0, first.stderr
+    eager, compiled = tmp_path / "intersection__intnet__0", tmp_path / "compiled"
+    shutil.copytree(eager, compiled)
+    assert run_train("--resume", str(eager), "--episodes", "8").returncode == 0
+    result = run_train("--resume", str(compiled), "--episodes", "8", "--compile", timeout=600)
+    assert result.returncode == 0, result.stderr
+    rows_e, rows_c = read_rows(eager), read_rows(compiled)
+    assert len(rows_e) == len(rows_c) > 1
+    for a, b in zip(rows_e, rows_c):
+        assert (a["update"], a["episodes"], a["env_steps"]) == (b["update"], b["episodes"], b["env_steps"])
+        for key in ("loss", "ac_loss", "entropy", "obs_loss", "team_return"):
+            assert float(a[key]) == pytest.approx(float(b[key]), rel=1e-4, abs=1e-6), key
+    pe, pc = params(eager), params(compiled)
+    assert pe.keys() == pc.keys()
+    assert all(torch.allclose(pe[k], pc[k], rtol=1e-4, atol=1e-6) for k in pe)
 
 
 def test_rerun_refuses_to_overwrite(short_run):
