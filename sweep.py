@@ -51,6 +51,7 @@ import signal
 import subprocess
 import sys
 import time
+from typing import Optional
 from dataclasses import dataclass
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -172,14 +173,37 @@ def _child_signals() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG = 1
 
 
-def run_one(argv: list[str], log_path: str) -> tuple[int, float]:
-    """Run one train.py process (its progress bar and messages go to log_path). -> (exit code, seconds)"""
+def run_one(argv: list[str], log_path: str, stop_file: Optional[str] = None) -> tuple[int, float]:
+    """Run one train.py process (its progress bar and messages go to log_path). -> (exit code, seconds)
+
+    stop_file (on Ray): a path in the runs' folder that the sweep's driver creates when it is stopped
+    (Ctrl-C, SIGTERM). Polled every few seconds: a run not yet started then returns at once (exit
+    code STOPPED), a running one is stopped the clean way, SIGTERM to train.py, which writes its
+    checkpoint and exits. A file, not a Ray call: a task blocked in ray.get gives its CPU back to
+    Ray, which would start one run too many; and the runs' folder is shared by every node anyway
+    (the sweep reads the checkpoints there)."""
     start = time.time()
+    stopped = (lambda: os.path.exists(stop_file)) if stop_file else (lambda: False)
+    if stopped():
+        return STOPPED, 0.0
     with open(log_path, "a") as log:
         log.write("$ " + shlex.join(argv) + "\n")
         log.flush()
-        rc = subprocess.run(argv, cwd=HERE, stdout=log, stderr=subprocess.STDOUT, preexec_fn=_child_signals).returncode
+        child = subprocess.Popen(argv, cwd=HERE, stdout=log, stderr=subprocess.STDOUT, preexec_fn=_child_signals)
+        while True:
+            try:
+                rc = child.wait(timeout=2.0)
+                break
+            except subprocess.TimeoutExpired:
+                if stopped():
+                    child.send_signal(signal.SIGTERM)
+                    rc = child.wait()
+                    break
     return rc, time.time() - start
+
+
+STOPPED = 130  # exit code of a run that a stopped sweep did not start, or stopped (train.py: interrupted)
+STOP_FILE = ".sweep-stop"  # in the runs' folder, while a stopped sweep's runs write their checkpoints
 
 
 def have_ray() -> bool:
@@ -190,8 +214,10 @@ def have_ray() -> bool:
     return True
 
 
-def run_all(todo: list[tuple[str, list[str], str]], use_ray: bool, address, cpus_per_run: float) -> dict:
-    """Run (name, argv, log) triples; -> {name: (exit code, seconds)}."""
+def run_all(todo: list[tuple[str, list[str], str]], use_ray: bool, address, cpus_per_run: float,
+            out: str = ".") -> dict:
+    """Run (name, argv, log) triples; -> {name: (exit code, seconds)}. Ctrl-C or SIGTERM stops every
+    run (each writes its checkpoint) and raises KeyboardInterrupt."""
     from tqdm import tqdm
 
     results = {}
@@ -208,18 +234,41 @@ def run_all(todo: list[tuple[str, list[str], str]], use_ray: bool, address, cpus
     ray.init(address=address, include_dashboard=False, log_to_driver=False,
              **({} if address else {"num_cpus": max(os.cpu_count() or 1, 1)}))
     remote = ray.remote(num_cpus=cpus_per_run)(run_one)
-    pending = {remote.remote(argv, log): name for name, argv, log in todo}
-    while pending:
-        ready, _ = ray.wait(list(pending), num_returns=1)
-        for ref in ready:
-            name = pending.pop(ref)
-            try:
-                results[name] = ray.get(ref)
-            except Exception as err:  # the task itself failed (a node lost, ...): report it, go on
-                print(f"{name}: Ray task failed: {err}", file=sys.stderr)
-                results[name] = (-1, 0.0)
-            bar.set_postfix_str(name)
-            bar.update()
+    stop_file = os.path.join(out, STOP_FILE)
+    if os.path.exists(stop_file):  # left by an earlier sweep that was stopped
+        os.remove(stop_file)
+    pending = {remote.remote(argv, log, stop_file): name for name, argv, log in todo}
+
+    def stop(signum, frame):  # SIGTERM (kill, a scheduler) ends the sweep the way Ctrl-C does
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        while pending:
+            # a short wait, so that a signal reaches this loop (Python runs its handlers between waits)
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=1.0)
+            for ref in ready:
+                name = pending.pop(ref)
+                try:
+                    results[name] = ray.get(ref)
+                except Exception as err:  # the task itself failed (a node lost, ...): report it, go on
+                    print(f"{name}: Ray task failed: {err}", file=sys.stderr)
+                    results[name] = (-1, 0.0)
+                bar.set_postfix_str(name)
+                bar.update()
+    except KeyboardInterrupt:
+        # Nothing new starts; the running runs' workers are killed, so their train.py children get
+        # SIGTERM (_child_signals) and write their checkpoints: the same command continues them.
+        bar.close()
+        print(f"\nsweep.py: stopping: {len(pending)} run(s) not finished; running ones write their checkpoints. "
+              f"Run the same command again to continue them.", file=sys.stderr)
+        open(stop_file, "w").close()  # runs not started return at once; running ones get SIGTERM
+        ray.wait(list(pending), num_returns=len(pending), timeout=300)  # until they have written their checkpoints
+        ray.shutdown()
+        os.remove(stop_file)
+        raise
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     bar.close()
     ray.shutdown()
     return results
@@ -311,7 +360,10 @@ def main(argv=None) -> int:
     print(where + (" (dry run)" if args.dry_run else ""))
     if args.dry_run or not todo:
         return 0
-    results = run_all(todo, use_ray, args.address, args.cpus_per_run)
+    try:
+        results = run_all(todo, use_ray, args.address, args.cpus_per_run, args.out)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the runs have written their checkpoints
+        return 130
     failed = {name: rc for name, (rc, _) in results.items() if rc != 0}
     for name, (rc, seconds) in sorted(results.items()):
         print(f"{name:34s} exit {rc}  {seconds / 60:.1f} min  log: {os.path.join(args.out, name + '.log')}")

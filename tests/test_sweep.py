@@ -5,6 +5,8 @@ The real sweeps use tiny budgets (intersection episodes, 2 streams, 10 env steps
 
 import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -148,3 +150,24 @@ def test_sweep_on_ray_with_two_cpus(tmp_path):
     assert "2 runs on Ray (this machine)" in result.stdout
     for name in ("intersection__intnet__0", "intersection__intnet-nosched__0"):
         assert sweep.episodes_done(str(out / name)) >= 3
+
+
+def test_a_stopped_sweep_stops_its_runs_the_clean_way(tmp_path):
+    """The stop file a stopped sweep (Ctrl-C, SIGTERM) writes: a running run gets SIGTERM and leaves
+    its checkpoint, a run not yet started does not start. (run_one as Ray runs it, without Ray.)"""
+    out, stop = tmp_path / "runs", tmp_path / "runs" / sweep.STOP_FILE
+    out.mkdir()
+    run = sweep.Run(("--scenario", "intersection", "--method", "nocomm", "--seed", "0", *TINY.split()))
+    argv, _ = sweep.command(run, str(out), 10**6)
+    done = {}
+    worker = threading.Thread(target=lambda: done.update(rc=sweep.run_one(argv, str(out / "a.log"), str(stop))[0]))
+    worker.start()
+    progress = out / run.name / "progress.csv"
+    deadline = time.time() + 120
+    while time.time() < deadline and not (progress.exists() and len(progress.read_text().splitlines()) > 2):
+        time.sleep(0.5)
+    stop.write_text("")
+    worker.join(timeout=120)
+    assert done["rc"] == train.EXIT_INTERRUPTED and sweep.episodes_done(str(out / run.name)) > 0
+    assert "train.py: interrupted at" in (out / "a.log").read_text()
+    assert sweep.run_one(argv, str(out / "b.log"), str(stop)) == (sweep.STOPPED, 0.0) and not (out / "b.log").exists()
