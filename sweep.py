@@ -45,6 +45,7 @@ import argparse
 import fnmatch
 import functools
 import os
+import re
 import shlex
 import shutil
 import signal
@@ -144,8 +145,9 @@ def collect(run: Run, out: str, dest: str, episodes: int) -> str:
     log = os.path.join(out, run.name + ".log")
     commands = []
     if os.path.exists(log):
-        with open(log, errors="replace") as fh:
-            commands = [line.split("$ ", 1)[1].strip() for line in fh if line.startswith("$ ")]
+        with open(log, errors="replace", newline="") as fh:
+            # anywhere in the log: a run killed mid-bar leaves no newline, so the next "$ " follows its bar
+            commands = [m.group(1).strip() for m in re.finditer(r"\$ (\S+ train\.py [^\r\n]*)", fh.read())]
     starts = [i for i, c in enumerate(commands) if "--resume" not in c]
     commands = commands[starts[-1]:] if starts else commands  # a restarted folder: from its last start on
     with open(os.path.join(dst, "commands.txt"), "w") as fh:
@@ -187,7 +189,7 @@ def run_one(argv: list[str], log_path: str, stop_file: Optional[str] = None) -> 
     if stopped():
         return STOPPED, 0.0
     with open(log_path, "a") as log:
-        log.write("$ " + shlex.join(argv) + "\n")
+        log.write(("\n" if log.tell() else "") + "$ " + shlex.join(argv) + "\n")  # on a line of its own
         log.flush()
         child = subprocess.Popen(argv, cwd=HERE, stdout=log, stderr=subprocess.STDOUT, preexec_fn=_child_signals)
         while True:

@@ -171,3 +171,21 @@ def test_a_stopped_sweep_stops_its_runs_the_clean_way(tmp_path):
     assert done["rc"] == train.EXIT_INTERRUPTED and sweep.episodes_done(str(out / run.name)) > 0
     assert "train.py: interrupted at" in (out / "a.log").read_text()
     assert sweep.run_one(argv, str(out / "b.log"), str(stop)) == (sweep.STOPPED, 0.0) and not (out / "b.log").exists()
+
+
+def test_collect_finds_a_command_that_follows_a_killed_runs_progress_bar(tmp_path, monkeypatch):
+    """A run killed mid-bar leaves no newline: the next command's "$ " line follows its bar."""
+    out, dest = tmp_path / "runs", tmp_path / "dest"
+    run = sweep.Run(("--scenario", "intersection", "--method", "nocomm", "--seed", "0"))
+    (out / run.name).mkdir(parents=True)
+    for name in sweep.COLLECTED:
+        (out / run.name / name).write_text("")
+    monkeypatch.setattr(sweep, "episodes_done", lambda path: 10)
+    start = f"{sys.executable} train.py --scenario intersection --method nocomm --seed 0 --episodes 10"
+    resume = f"{sys.executable} train.py --resume {out / run.name} --episodes 10"
+    (out / f"{run.name}.log").write_text(f"$ {start}\n\rbar:  5%| 50/1000 [00:01]\rbar: 9%| 90/1000 [00:02]"
+                                         f"$ {resume} --compile\n\rbar: 100%|\ndone\n")
+    assert "2 command(s)" in sweep.collect(run, str(out), str(dest), 10)
+    assert (dest / run.name / "commands.txt").read_text().splitlines() == [
+        "python train.py --scenario intersection --method nocomm --seed 0 --episodes 10",
+        f"python train.py --resume {out / run.name} --episodes 10 --compile"]
