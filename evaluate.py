@@ -1060,15 +1060,20 @@ def paper_comparison(results: list[dict], references: dict, args: Args) -> str:
     md.append("| IntNet has the highest arrival rate in all three scenarios (Table I) | IntNet's mean above every "
               "baseline's in each scenario | " + ("; ".join(lines) or "-") + f" | {verdict(ok, len(have) == 3, n_min)} |")
     # 2. merge hardest for the baselines
-    baselines = [m for m in METHOD_ORDER if m != "intnet" and all(cells[(m, sc)]["n"] for sc in PAPER_SCENARIOS)]
-    merge_lowest = {m: cells[(m, "merge")]["mean"] <= min(cells[(m, sc)]["mean"] for sc in PAPER_SCENARIOS)
+    # Judged on the scenarios measured so far: a merge above one of them is not the lowest whatever the
+    # missing cell gives, so a partial column can already refute the claim (the verdict says it is partial).
+    measured_in = {m: [sc for sc in PAPER_SCENARIOS if cells[(m, sc)]["n"]] for m in METHOD_ORDER if m != "intnet"}
+    baselines = [m for m, scs in measured_in.items() if "merge" in scs and len(scs) >= 2]
+    merge_lowest = {m: cells[(m, "merge")]["mean"] <= min(cells[(m, sc)]["mean"] for sc in measured_in[m])
                     for m in baselines}  # a tie with another scenario counts as lowest
     ok = None if not baselines else all(merge_lowest.values())
+    complete = len(baselines) == 4 and all(len(measured_in[m]) == 3 for m in baselines)
     md.append("| Lane merging is the hardest scenario for the baselines (§IV-A) | merge is each baseline's lowest arrival "
               "of the three (ties count) | " + ("; ".join(
-                  f"{METHOD_LABEL[m]}: " + " / ".join(f"{cells[(m, sc)]['mean']:.1f}" for sc in PAPER_SCENARIOS)
+                  f"{METHOD_LABEL[m]}: " + " / ".join(f"{cells[(m, sc)]['mean']:.1f}" if cells[(m, sc)]["n"] else "-"
+                                                      for sc in PAPER_SCENARIOS)
                   + ("" if merge_lowest[m] else " (merge not lowest)") for m in baselines) or "-")
-              + f" (highway / intersection / merge) | {verdict(ok, len(baselines) == 4, n_min)} |")
+              + f" (highway / intersection / merge) | {verdict(ok, complete, n_min)} |")
     # 3. collisions grow more slowly with CAV count for IntNet
     ns = [n for n in TABLE2_CAVS if t2[("intnet", n)]["n"] and t2[("ic3net", n)]["n"]]
     if len(ns) >= 2:

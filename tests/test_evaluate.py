@@ -432,3 +432,13 @@ def test_a_table_cell_refuses_runs_of_different_learner_settings(tmp_path, capsy
     evaluate.check_one_learner_per_cell(found, allow=True)   # --mixed-learners: named, not refused
     assert "mixes runs trained with different learner settings" in capsys.readouterr().err
     evaluate.check_one_learner_per_cell([r for r in found if "lrlinear" not in r["name"]])  # one setting per cell: fine
+
+
+def test_a_partial_table1_already_refutes_merge_hardest_when_merge_beats_a_measured_scenario(tmp_path):
+    """Without the highway column: a baseline whose merge arrival is above its intersection arrival
+    cannot have the merge as its lowest, whatever the highway gives; one that is below still could."""
+    results = [r for r in claims_results() if r["scenario"] != "highway"]
+    assert claim_verdicts(results, tmp_path)[1] == "**supported** (provisional: some cells missing)"
+    easy_merge = [{**r, "arrival_rate": 85.0} if (r["scenario"], r["method"], r["n_agents"]) == ("merge", "ic3net", 3)
+                  else r for r in results]
+    assert claim_verdicts(easy_merge, tmp_path)[1] == "**not supported** (provisional: some cells missing)"
