@@ -259,8 +259,8 @@ def run_all(todo: list[tuple[str, list[str], str]], use_ray: bool, address, cpus
                 bar.set_postfix_str(name)
                 bar.update()
     except KeyboardInterrupt:
-        # Nothing new starts; the running runs' workers are killed, so their train.py children get
-        # SIGTERM (_child_signals) and write their checkpoints: the same command continues them.
+        # Nothing new starts: the stop file makes every run_one return or SIGTERM its train.py, which
+        # writes its checkpoint; the same command continues them.
         bar.close()
         print(f"\nsweep.py: stopping: {len(pending)} run(s) not finished; running ones write their checkpoints. "
               f"Run the same command again to continue them.", file=sys.stderr)
@@ -365,7 +365,7 @@ def main(argv=None) -> int:
     try:
         results = run_all(todo, use_ray, args.address, args.cpus_per_run, args.out)
     except KeyboardInterrupt:  # Ctrl-C or SIGTERM: the runs have written their checkpoints
-        return 130
+        return STOPPED
     failed = {name: rc for name, (rc, _) in results.items() if rc != 0}
     for name, (rc, seconds) in sorted(results.items()):
         print(f"{name:34s} exit {rc}  {seconds / 60:.1f} min  log: {os.path.join(args.out, name + '.log')}")

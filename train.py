@@ -153,8 +153,8 @@ class Args:
     """torch threads of the training process (0 = one per core: the lockstep batch of B*N agents runs
     about 1.1x faster on 2 threads than on 1; the engine itself uses one core)"""
     compile: bool = False
-    """torch.compile the model's forward (PyTorch's inductor: about 1.5x faster IntNet updates on this
-    project's CPUs, bench.py compile, after a compile of a minute or two at each start and resume).
+    """torch.compile the model's forward (PyTorch's inductor: about 1.9x faster IntNet training on this
+    project's CPUs, bench.py compile, after a compile of seconds to a minute at each start and resume).
     The same equations; float rounding differs, so a compiled run is not bit-identical to an
     eager run of the same seed. Given per process, not saved: a --resume compiles only with --compile"""
     checkpoint_every: int = 500
