@@ -209,11 +209,10 @@ STOP_FILE = ".sweep-stop"  # in the runs' folder, while a stopped sweep's runs w
 
 
 def have_ray() -> bool:
-    try:
-        import ray  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    """Whether Ray is installed (found, not imported: a dry run or a bad flag should not pay Ray's import)."""
+    import importlib.util
+
+    return importlib.util.find_spec("ray") is not None
 
 
 def run_all(todo: list[tuple[str, list[str], str]], use_ray: bool, address, cpus_per_run: float,

@@ -43,6 +43,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import importlib
 import json
 import math
@@ -179,8 +180,10 @@ class Args:
 # ----------------------------------------------------------------------------------------------
 # Command line: argparse built from the dataclass, so `--help` is the field docstrings.
 # ----------------------------------------------------------------------------------------------
+@functools.lru_cache(maxsize=None)
 def _field_docs(cls) -> dict[str, str]:
-    """The docstring written under each dataclass field (read from the source, as tyro does)."""
+    """The docstring written under each dataclass field (read from the source, as tyro does).
+    Cached: reading and parsing the source is most of a parse_args call (sweep.py makes one per run)."""
     import ast
     import inspect
     import textwrap

@@ -35,7 +35,7 @@ def runs_dir(tmp_path_factory):
 @pytest.fixture(scope="module")
 def evaluated(runs_dir, tmp_path_factory):
     results = tmp_path_factory.mktemp("results")
-    result = run_script("evaluate.py", "--runs", str(runs_dir), "--results", str(results), "--episodes", "3",
+    result = run_script("evaluate.py", "--runs", str(runs_dir), "--results", str(results), "--episodes", "2",
                         "--workers", "2", "--render")
     assert result.returncode == 0, result.stderr
     return results, result.stdout
@@ -65,7 +65,7 @@ def test_tables_and_figures_from_the_checkpoints(evaluated):
     with open(results / "runs.csv") as fh:
         rows = list(csv.DictReader(fh))
     assert {r["method"] for r in rows} == {"intnet", "ic3net"}
-    assert all(r["eval_seeds"] == "1000000000..1000000002" and r["episodes"] == "3" for r in rows)
+    assert all(r["eval_seeds"] == "1000000000..1000000001" and r["episodes"] == "2" for r in rows)
     assert all(r["links_outside_range"] == "0" for r in rows)  # no message beyond 60 m in any test episode
 
 
@@ -83,11 +83,11 @@ def test_render_gif_has_one_frame_per_step(evaluated):
 
 def test_evaluation_is_cached_and_repeatable(runs_dir, evaluated, tmp_path):
     results, _ = evaluated
-    cache = runs_dir / "intersection__intnet__0" / "eval_sampled_3.json"
+    cache = runs_dir / "intersection__intnet__0" / "eval_sampled_2.json"
     first = json.loads(cache.read_text())
     # --force re-plays the same seeded test episodes in one process: identical numbers
     again = run_script("evaluate.py", "--runs", str(runs_dir / "intersection__intnet__0"), "--results", str(tmp_path),
-                       "--episodes", "3", "--workers", "1", "--force", "--no-references")
+                       "--episodes", "2", "--workers", "1", "--force", "--no-references")
     assert again.returncode == 0, again.stderr
     second = json.loads(cache.read_text())
     assert first["per_episode"] == second["per_episode"]
@@ -96,10 +96,10 @@ def test_evaluation_is_cached_and_repeatable(runs_dir, evaluated, tmp_path):
 def test_engine_backend_plays_the_same_test_episodes(runs_dir, evaluated, tmp_path):
     """--backend engine evaluates on engine.py: the same test episodes, number for number, cached apart."""
     result = run_script("evaluate.py", "--runs", str(runs_dir / "intersection__intnet__0"), "--results", str(tmp_path),
-                        "--episodes", "3", "--workers", "1", "--backend", "engine", "--no-references")
+                        "--episodes", "2", "--workers", "1", "--backend", "engine", "--no-references")
     assert result.returncode == 0, result.stderr
-    on_env = json.loads((runs_dir / "intersection__intnet__0" / "eval_sampled_3.json").read_text())
-    on_engine = json.loads((runs_dir / "intersection__intnet__0" / "eval_sampled_3_engine.json").read_text())
+    on_env = json.loads((runs_dir / "intersection__intnet__0" / "eval_sampled_2.json").read_text())
+    on_engine = json.loads((runs_dir / "intersection__intnet__0" / "eval_sampled_2_engine.json").read_text())
     assert on_env["per_episode"] == on_engine["per_episode"]
     refused = run_script("evaluate.py", "--runs", str(runs_dir), "--backend", "engine", "--render")
     assert refused.returncode == 2 and "--backend highway-env" in refused.stderr

@@ -8,6 +8,7 @@ import sys
 import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -67,36 +68,51 @@ def test_compile_goes_on_every_command_and_not_into_the_folder_name(tmp_path):
 
 
 def sweep_cmd(*flags):
+    """`python sweep.py FLAGS` as a subprocess (the Ray test: Ray in a process of its own)."""
     return subprocess.run([sys.executable, "sweep.py", *flags], cwd=ROOT, capture_output=True, text=True, timeout=400)
 
 
-def test_sweep_starts_skips_and_resumes_runs(tmp_path):
+@pytest.fixture
+def sweep_main(capsys):
+    """sweep.main(FLAGS) in this process, like sweep_cmd but without a new interpreter importing torch
+    each time (its runs are still train.py subprocesses). -> .returncode, .stdout, .stderr"""
+    def call(*flags):
+        try:
+            rc = sweep.main(list(flags))
+        except SystemExit as exit:  # argparse's error: exit code 2, the message on stderr
+            rc = exit.code
+        out, err = capsys.readouterr()
+        return SimpleNamespace(returncode=rc, stdout=out, stderr=err)
+    return call
+
+
+def test_sweep_starts_skips_and_resumes_runs(tmp_path, sweep_main):
     """Without Ray: both Table III runs start, a second call skips them, a larger budget resumes them
     exactly where their checkpoints stopped."""
     out = tmp_path / "runs"
-    first = sweep_cmd("table3", "--seeds", "0", "--episodes", "4", "--out", str(out), "--no-ray", "--train-flags", TINY)
+    first = sweep_main("table3", "--seeds", "0", "--episodes", "4", "--out", str(out), "--no-ray", "--train-flags", TINY)
     assert first.returncode == 0, first.stdout + first.stderr
     for name in ("intersection__intnet__0", "intersection__intnet-nosched__0"):
         assert sweep.episodes_done(str(out / name)) >= 4
         assert (out / f"{name}.log").exists()
     config = train.load_checkpoint(str(out / "intersection__intnet-nosched__0"))["config"]
     assert config["no_scheduler"] and config["batch_size"] == 10 and config["learner_threads"] == 1
-    again = sweep_cmd("table3", "--seeds", "0", "--episodes", "4", "--out", str(out), "--no-ray")
+    again = sweep_main("table3", "--seeds", "0", "--episodes", "4", "--out", str(out), "--no-ray")
     assert again.returncode == 0 and "nothing to run" in again.stdout and again.stdout.count("done (") == 2
     done = {n: sweep.episodes_done(str(out / n)) for n in ("intersection__intnet__0", "intersection__intnet-nosched__0")}
     budget = max(done.values()) + 10  # an update holds whole episodes, so a run may pass its budget a little
-    more = sweep_cmd("table3", "--seeds", "0", "--episodes", str(budget), "--out", str(out), "--no-ray", "--dry-run")
+    more = sweep_main("table3", "--seeds", "0", "--episodes", str(budget), "--out", str(out), "--no-ray", "--dry-run")
     for n, before in done.items():
         assert f"{n:34s} resume at {before:,} -> {budget:,} episodes" in more.stdout
     assert more.stdout.count("--resume") == 2
     assert {n: sweep.episodes_done(str(out / n)) for n in done} == done  # a dry run runs nothing
-    more = sweep_cmd("table3", "--seeds", "0", "--episodes", str(budget), "--out", str(out), "--no-ray")
+    more = sweep_main("table3", "--seeds", "0", "--episodes", str(budget), "--out", str(out), "--no-ray")
     assert more.returncode == 0, more.stdout + more.stderr
     assert all(sweep.episodes_done(str(out / n)) >= budget for n in done)
     # --collect: the finished runs' small files and the exact commands, nothing else; unfinished runs stay out
     dest = tmp_path / "collected"
     (out / "intersection__intnet-nosched__0" / "eval_sampled_3.json").write_text("{}")  # evaluate.py's cache goes too
-    got = sweep_cmd("table3", "--seeds", "0", "--episodes", str(budget), "--out", str(out), "--collect", str(dest))
+    got = sweep_main("table3", "--seeds", "0", "--episodes", str(budget), "--out", str(out), "--collect", str(dest))
     assert got.returncode == 0 and got.stdout.count("collected (") == 2, got.stdout + got.stderr
     run = dest / "intersection__intnet-nosched__0"
     assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt", "commands.txt", "config.json", "eval_sampled_3.json",
@@ -105,13 +121,13 @@ def test_sweep_starts_skips_and_resumes_runs(tmp_path):
     assert commands[0].startswith("python train.py --scenario intersection --method intnet --no-scheduler --seed 0 ")
     assert commands[1] == f"python train.py --resume {out / run.name} --episodes {budget}" and len(commands) == 2
     assert sweep.episodes_done(str(run)) == sweep.episodes_done(str(out / run.name))
-    later = sweep_cmd("table3", "--seeds", "0", "--episodes", str(budget + 10**6), "--out", str(out), "--collect",
+    later = sweep_main("table3", "--seeds", "0", "--episodes", str(budget + 10**6), "--out", str(out), "--collect",
                       str(tmp_path / "none"))
     assert later.stdout.count("not finished") == 2 and not (tmp_path / "none").exists()
 
 
-def test_only_keeps_the_matching_runs_glob_by_glob(tmp_path):
-    result = sweep_cmd("table1", "--seeds", "0,1", "--only", "merge__*,*__intnet__1", "--out", str(tmp_path), "--dry-run")
+def test_only_keeps_the_matching_runs_glob_by_glob(tmp_path, sweep_main):
+    result = sweep_main("table1", "--seeds", "0,1", "--only", "merge__*,*__intnet__1", "--out", str(tmp_path), "--dry-run")
     assert result.returncode == 0, result.stderr
     listed = [line.split()[0] for line in result.stdout.splitlines() if "-> 100,000 episodes" in line]
     assert listed == ([f"merge__{m}__{s}" for s in (0, 1) for m in sweep.METHODS] +  # merge__intnet__1 once
@@ -119,8 +135,8 @@ def test_only_keeps_the_matching_runs_glob_by_glob(tmp_path):
     assert "13 runs" in result.stdout
 
 
-def test_several_tables_run_in_the_order_given_and_shared_runs_once(tmp_path):
-    result = sweep_cmd("table3", "table2", "--seeds", "0", "--only", "*intnet*", "--out", str(tmp_path), "--dry-run")
+def test_several_tables_run_in_the_order_given_and_shared_runs_once(tmp_path, sweep_main):
+    result = sweep_main("table3", "table2", "--seeds", "0", "--only", "*intnet*", "--out", str(tmp_path), "--dry-run")
     assert result.returncode == 0, result.stderr
     listed = [line.split()[0] for line in result.stdout.splitlines() if "-> 100,000 episodes" in line]
     assert listed == ["intersection__intnet__0", "intersection__intnet-nosched__0"] + [
@@ -136,8 +152,8 @@ def test_several_tables_run_in_the_order_given_and_shared_runs_once(tmp_path):
     (["table1", "--episodes", "0"], "--episodes must be a positive integer"),
     (["table1", "--train-flags", "--bogus 1"], "is not valid for train.py"),
 ])
-def test_bad_flags_exit_2(flags, expected):
-    result = sweep_cmd(*flags, "--dry-run")
+def test_bad_flags_exit_2(flags, expected, sweep_main):
+    result = sweep_main(*flags, "--dry-run")
     assert result.returncode == 2 and expected in result.stderr, result.stderr
 
 
