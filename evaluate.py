@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import csv
 import fnmatch
+import hashlib
 import json
 import math
 import multiprocessing
@@ -302,6 +303,23 @@ def load_run(run: dict):
     return ckpt["method"], spec, ckpt["model_config"], state, ckpt["episodes"]
 
 
+def checkpoint_digest(path: str) -> str:
+    """SHA-256 of a checkpoint file: the key of the evaluations cached beside it. Its content, not its
+    modification time: a fresh clone (or a copy) gives every committed checkpoint a new mtime, and an
+    mtime key would re-evaluate all of them; a checkpoint that training overwrote has a new digest."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def cache_matches(cached: dict, digest: str) -> bool:
+    """Whether a cached evaluation (an eval_*.json) was computed from the checkpoint with this digest,
+    in this EVAL_FORMAT; sweep.py's --collect uses it to leave stale caches behind."""
+    return cached.get("checkpoint_sha256") == digest and cached.get("format") == EVAL_FORMAT
+
+
 def evaluate_run(run: dict, args: Args, channel: Optional[dict] = None) -> dict:
     """Play args.episodes test episodes (seeds 10**9 + i) with the run's checkpoint; cached.
 
@@ -316,11 +334,11 @@ def evaluate_run(run: dict, args: Args, channel: Optional[dict] = None) -> dict:
     suffix = "" if label == "none" else f"_ch-{label}"
     suffix += "" if args.backend == "highway-env" else f"_{args.backend}"
     cache = os.path.join(run["dir"], f"eval_{mode}_{args.episodes}{suffix}.json")
-    mtime = os.path.getmtime(run["checkpoint"])
+    digest = checkpoint_digest(run["checkpoint"])
     if not args.force and os.path.exists(cache):
         with open(cache) as fh:
             cached = json.load(fh)
-        if cached.get("checkpoint_mtime") == mtime and cached.get("format") == EVAL_FORMAT:
+        if cache_matches(cached, digest):
             return cached
     method, spec, cfg, state, trained = load_run(run)
     spec = {**spec, "backend": args.backend}
@@ -339,7 +357,7 @@ def evaluate_run(run: dict, args: Args, channel: Optional[dict] = None) -> dict:
     result = {"run": run["name"], **run_key(run), "eval_channel": label, **channel, "trained_episodes": trained,
               **summarise(episodes, args, reward_type=reward_type, gamma=run["config"]["args"]["gamma"],
                           env_version=run_key(run)["env_version"]),
-              "checkpoint_mtime": mtime, "format": EVAL_FORMAT}
+              "checkpoint_sha256": digest, "format": EVAL_FORMAT}
     with open(cache + ".tmp", "w") as fh:
         json.dump(result, fh)
     os.replace(cache + ".tmp", cache)

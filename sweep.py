@@ -44,6 +44,7 @@ from __future__ import annotations
 import argparse
 import fnmatch
 import functools
+import json
 import os
 import re
 import shlex
@@ -138,10 +139,21 @@ def collect(run: Run, out: str, dest: str, episodes: int) -> str:
     done = episodes_done(src)
     if done < episodes:
         return f"not finished ({done:,} of {episodes:,} episodes): not collected"
+    import evaluate
+
     os.makedirs(dst, exist_ok=True)
-    cached = [n for n in sorted(os.listdir(src)) if fnmatch.fnmatch(n, "eval_*.json")]  # evaluate.py's caches
+    # evaluate.py's caches, those of this checkpoint only: one evaluated at 40k, before the run went on
+    # to 100k, is stale and stays behind (an older copy of it in dst goes too)
+    digest = evaluate.checkpoint_digest(os.path.join(src, "checkpoint.pt"))
+    cached, stale = [], []
+    for name in sorted(n for n in os.listdir(src) if fnmatch.fnmatch(n, "eval_*.json")):
+        with open(os.path.join(src, name)) as fh:
+            (cached if evaluate.cache_matches(json.load(fh), digest) else stale).append(name)
     for name in COLLECTED + tuple(cached):
         shutil.copy2(os.path.join(src, name), os.path.join(dst, name))
+    for name in stale:
+        if os.path.exists(os.path.join(dst, name)):
+            os.remove(os.path.join(dst, name))
     log = os.path.join(out, run.name + ".log")
     commands = []
     if os.path.exists(log):
@@ -155,7 +167,8 @@ def collect(run: Run, out: str, dest: str, episodes: int) -> str:
             fh.write("# started outside sweep.py (its flags are the args in config.json)"
                      + ("; continued with:\n" if commands else "; no sweep log\n"))
         fh.write("".join(c.replace(sys.executable, "python").replace(HERE + os.sep, "") + "\n" for c in commands))
-    return f"collected ({done:,} episodes, {len(commands)} command(s)) -> {dst}"
+    left = f", {len(stale)} stale eval cache(s) left behind" if stale else ""
+    return f"collected ({done:,} episodes, {len(commands)} command(s){left}) -> {dst}"
 
 
 def _child_signals() -> None:

@@ -93,6 +93,31 @@ def test_evaluation_is_cached_and_repeatable(runs_dir, evaluated, tmp_path):
     assert first["per_episode"] == second["per_episode"]
 
 
+def test_cache_follows_the_checkpoints_content_not_its_mtime(runs_dir, evaluated, tmp_path, monkeypatch):
+    """A copy of a run folder (a fresh clone: every file gets a new mtime) reuses its cached evaluation;
+    a checkpoint with other contents (training went on) is evaluated again."""
+    import shutil
+
+    copy = tmp_path / "intersection__intnet__0"
+    shutil.copytree(runs_dir / "intersection__intnet__0", copy, copy_function=shutil.copyfile)  # new mtimes
+    run = evaluate.find_runs(str(copy))[0]
+    args = evaluate.parse_args(["--runs", str(copy), "--episodes", "2", "--workers", "1"])
+
+    def no_play(*a, **k):
+        raise AssertionError("played an episode: the cache was not used")
+
+    monkeypatch.setattr(train, "run_episode", no_play)
+    cached = json.loads((copy / "eval_sampled_2.json").read_text())
+    assert evaluate.evaluate_run(run, args) == cached
+    ckpt = train.load_checkpoint(str(copy / "checkpoint.pt"))
+    ckpt["episodes"] += 1  # as if training had gone on
+    import torch
+
+    torch.save(ckpt, copy / "checkpoint.pt")
+    with pytest.raises(AssertionError, match="cache was not used"):
+        evaluate.evaluate_run(run, args)
+
+
 def test_engine_backend_plays_the_same_test_episodes(runs_dir, evaluated, tmp_path):
     """--backend engine evaluates on engine.py: the same test episodes, number for number, cached apart."""
     result = run_script("evaluate.py", "--runs", str(runs_dir / "intersection__intnet__0"), "--results", str(tmp_path),

@@ -3,6 +3,7 @@
 The real sweeps use tiny budgets (intersection episodes, 2 streams, 10 env steps per update).
 """
 
+import json
 import subprocess
 import sys
 import threading
@@ -15,6 +16,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import evaluate  # noqa: E402
 import sweep  # noqa: E402
 import train  # noqa: E402
 
@@ -111,9 +113,16 @@ def test_sweep_starts_skips_and_resumes_runs(tmp_path, sweep_main):
     assert all(sweep.episodes_done(str(out / n)) >= budget for n in done)
     # --collect: the finished runs' small files and the exact commands, nothing else; unfinished runs stay out
     dest = tmp_path / "collected"
-    (out / "intersection__intnet-nosched__0" / "eval_sampled_3.json").write_text("{}")  # evaluate.py's cache goes too
+    # evaluate.py's cache of this checkpoint goes too; one of an earlier checkpoint (another digest) stays behind
+    src = out / "intersection__intnet-nosched__0"
+    digest = evaluate.checkpoint_digest(str(src / "checkpoint.pt"))
+    (src / "eval_sampled_3.json").write_text(json.dumps({"checkpoint_sha256": digest, "format": evaluate.EVAL_FORMAT}))
+    (src / "eval_sampled_100.json").write_text(json.dumps({"checkpoint_sha256": "0" * 64, "format": evaluate.EVAL_FORMAT}))
+    (dest / src.name).mkdir(parents=True)
+    (dest / src.name / "eval_sampled_100.json").write_text("{}")  # collected before: stale now, removed
     got = sweep_main("table3", "--seeds", "0", "--episodes", str(budget), "--out", str(out), "--collect", str(dest))
     assert got.returncode == 0 and got.stdout.count("collected (") == 2, got.stdout + got.stderr
+    assert got.stdout.count("1 stale eval cache(s) left behind") == 1, got.stdout
     run = dest / "intersection__intnet-nosched__0"
     assert sorted(p.name for p in run.iterdir()) == ["checkpoint.pt", "commands.txt", "config.json", "eval_sampled_3.json",
                                                       "progress.csv"]
