@@ -217,7 +217,8 @@ def run_one(argv: list[str], log_path: str, stop_file: Optional[str] = None) -> 
     return rc, time.time() - start
 
 
-STOPPED = 130  # exit code of a run that a stopped sweep did not start, or stopped (train.py: interrupted)
+STOPPED = 130  # exit code of a run that a stopped sweep did not start, or stopped: train.EXIT_INTERRUPTED, spelled
+# out here so that sweep.py imports train (and torch) only when it needs it (tests/test_sweep.py checks the two agree)
 STOP_FILE = ".sweep-stop"  # in the runs' folder, while a stopped sweep's runs write their checkpoints
 
 

@@ -193,6 +193,7 @@ def test_a_stopped_sweep_stops_its_runs_the_clean_way(tmp_path):
         time.sleep(0.5)
     stop.write_text("")
     worker.join(timeout=120)
+    assert sweep.STOPPED == train.EXIT_INTERRUPTED  # a stopped sweep exits as its stopped runs do
     assert done["rc"] == train.EXIT_INTERRUPTED and sweep.episodes_done(str(out / run.name)) > 0
     assert "train.py: interrupted at" in (out / "a.log").read_text()
     assert sweep.run_one(argv, str(out / "b.log"), str(stop)) == (sweep.STOPPED, 0.0) and not (out / "b.log").exists()
