@@ -459,8 +459,6 @@ def reference_episode(task: tuple) -> dict:
 
 def source_fingerprint() -> str:
     """Hash of the files that define the scenarios and the reference policies (cache key)."""
-    import hashlib
-
     here = os.path.dirname(os.path.abspath(__file__))
     digest = hashlib.sha256()
     for name in ("env.py", "policies.py", "rules.py"):
