@@ -1195,7 +1195,10 @@ def plot_learning_curves(runs: list[dict], args: Args) -> list[str]:
                 ys = np.stack([smoothed_curve(p, metric, args.curve_window, grid) for p in curves])
                 mean, std = ys.mean(0), (ys.std(0, ddof=1) if len(ys) > 1 else np.zeros_like(grid))
                 ax.plot(grid, mean, label=f"{METHOD_LABEL[method]} (n={len(ys)})")
-                ax.fill_between(grid, mean - std, mean + std, alpha=0.25)
+                low, high = mean - std, mean + std
+                if metric == "arrival_rate":  # a rate cannot leave [0, 100]: clip the band, not the mean
+                    low, high = np.clip(low, 0, 100), np.clip(high, 0, 100)
+                ax.fill_between(grid, low, high, alpha=0.25)
             ax.set_title(SCENARIO_LABEL[sc])
             ax.set_xlabel("training episodes")
             ax.set_ylabel(ylabel)
