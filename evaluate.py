@@ -1180,8 +1180,10 @@ def plot_learning_curves(runs: list[dict], args: Args) -> list[str]:
     import matplotlib.pyplot as plt
 
     written = []
-    for metric, fig_name, ylabel in (("team_return", "fig4_team_reward", "team reward (episode return)"),
-                                     ("arrival_rate", "fig5_success", "success (arrival) rate (%)")):
+    # (metric, figure, y label, bounds of the metric: a rate's band is clipped to [0, 100], never its mean)
+    for metric, fig_name, ylabel, bounds in (
+            ("team_return", "fig4_team_reward", "team reward (episode return)", (None, None)),
+            ("arrival_rate", "fig5_success", "success (arrival) rate (%)", (0, 100))):
         fig, axes = plt.subplots(1, len(SCENARIO_LABEL), figsize=(5 * len(SCENARIO_LABEL), 4))
         for ax, sc in zip(axes, SCENARIO_LABEL):
             for method in METHOD_ORDER:
@@ -1195,10 +1197,7 @@ def plot_learning_curves(runs: list[dict], args: Args) -> list[str]:
                 ys = np.stack([smoothed_curve(p, metric, args.curve_window, grid) for p in curves])
                 mean, std = ys.mean(0), (ys.std(0, ddof=1) if len(ys) > 1 else np.zeros_like(grid))
                 ax.plot(grid, mean, label=f"{METHOD_LABEL[method]} (n={len(ys)})")
-                low, high = mean - std, mean + std
-                if metric == "arrival_rate":  # a rate cannot leave [0, 100]: clip the band, not the mean
-                    low, high = np.clip(low, 0, 100), np.clip(high, 0, 100)
-                ax.fill_between(grid, low, high, alpha=0.25)
+                ax.fill_between(grid, np.clip(mean - std, *bounds), np.clip(mean + std, *bounds), alpha=0.25)
             ax.set_title(SCENARIO_LABEL[sc])
             ax.set_xlabel("training episodes")
             ax.set_ylabel(ylabel)
