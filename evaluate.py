@@ -689,6 +689,13 @@ def best_constant(refs: dict) -> Optional[tuple[str, float]]:
     return max(constants, key=lambda x: x[1]) if constants else None
 
 
+def floor_and_ceiling(refs: dict) -> list[str]:
+    """Names of the best constant action (by arrival) and the rule among refs, those present: the two
+    reference rows that Table III and Fig. 8 print beside their learned rows (same test seeds)."""
+    floor = best_constant(refs)
+    return ([floor[0]] if floor else []) + (["rule"] if "rule" in refs else [])
+
+
 def reference_table(references: dict, args: Args) -> str:
     """Floors and ceilings per scenario: arrival, collision, team return and the discounted team
     return (gamma of Table V) of every reference policy, so the reward can be checked to ask for
@@ -863,8 +870,7 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
         if not runs:
             missing.append(label)
     refs = references.get(("intersection", default_n("intersection")), {})  # floor and ceiling, same test seeds
-    floor = best_constant(refs)
-    for name in ([floor[0]] if floor else []) + (["rule"] if "rule" in refs else []):
+    for name in floor_and_ceiling(refs):
         rows.append([REFERENCE_LABEL[name], "-", "-", "-", f"{refs[name]['arrival_rate']:.1f}"])
         csv_rows.append(stat_row({"setting": name}, [refs[name]], "arrival_rate"))
     out.append(write_table(os.path.join(args.results, "table3_scheduler"),
@@ -888,9 +894,14 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
         csv_rows.append(stat)
         if not runs:
             missing.append(f"H={h}")
+    refs = references.get(("merge", default_n("merge")), {})  # floor and ceiling, same test seeds
+    for name in floor_and_ceiling(refs):
+        rows.append([REFERENCE_LABEL[name], f"{refs[name]['arrival_rate']:.1f}"])
+        csv_rows.append(stat_row({"horizon": name}, [refs[name]], "arrival_rate"))
     out.append(write_table(os.path.join(args.results, "fig8_horizon"), "Fig. 8: test success rate (%) vs horizon H (lane merging)",
                            ["H", "Success rate (%)"], rows, csv_rows,
-                           [common, budget_note(used), "missing runs: " + (", ".join(missing) or "none")]))
+                           [common, budget_note(used), "missing runs: " + (", ".join(missing) or "none"),
+                            REFERENCE_NOTE + "; here the merge's best constant action (by arrival) and the rule"]))
 
     out.append(paper_comparison(results, references, args))
 
