@@ -696,6 +696,34 @@ def floor_and_ceiling(refs: dict) -> list[str]:
     return ([floor[0]] if floor else []) + (["rule"] if "rule" in refs else [])
 
 
+def same_outcome(a: dict, b: dict, tol: float = 1e-6) -> bool:
+    """Two test episodes (per_episode entries, same env seed) that end alike: the same length, the
+    same arrival and collision flags and the same team return to `tol`. Two policies whose episodes
+    end alike on the same seeds drove alike: the rewards sum every CAV's speed at every step."""
+    keys = ("steps", "arrived_all", "collided")
+    if any(a.get(k) != b.get(k) for k in keys) or "team_return" not in a or "team_return" not in b:
+        return False
+    return abs(a["team_return"] - b["team_return"]) <= tol
+
+
+def constant_twin(result: dict, refs: dict) -> Optional[tuple[str, int, int]]:
+    """(constant action, episodes, of how many) that ends the most of a learned run's test episodes
+    as the run does (same_outcome, same env seeds), or None without constant-action references. A run
+    whose twin matches nearly every episode drives as that constant action does: it has learned
+    nothing, however its action shares look (an action that changes nothing, e.g. FASTER at the top
+    speed, looks different in the shares only)."""
+    mine = result.get("per_episode") or []
+    best = None
+    for name, ref in refs.items():
+        theirs = ref.get("per_episode") or []
+        if not name.startswith("constant:") or len(theirs) != len(mine) or not mine:
+            continue
+        same = sum(same_outcome(a, b) for a, b in zip(mine, theirs))
+        if best is None or same > best[1]:
+            best = (name.split(":", 1)[1], same, len(mine))
+    return best
+
+
 def reference_table(references: dict, args: Args) -> str:
     """Floors and ceilings per scenario: arrival, collision, team return and the discounted team
     return (gamma of Table V) of every reference policy, so the reward can be checked to ask for
@@ -906,12 +934,16 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
     out.append(paper_comparison(results, references, args))
 
     # Every run, for reference.
+    for r in all_results:  # the constant action that ends the most test episodes as the run does (runs.md)
+        same_env = r.get("env_version", "v2") == args.env_version  # the references ran on args.env_version
+        twin = constant_twin(r, references.get((r["scenario"], r.get("n_agents")), {}) if same_env else {})
+        r["constant_twin"], r["constant_twin_episodes"] = (twin[0], twin[1]) if twin else (None, None)
     with open(os.path.join(args.results, "runs.csv"), "w", newline="") as fh:
         fields = ["run", "env_version", "scenario", "method", "seed", "n_agents", "horizon", "scheduler", "train_channel",
                   "eval_channel", "trained_episodes", "mode", "episodes", "eval_seeds", "arrival_rate", "collision_rate",
                   "team_return", "discounted_team_return", "graph_density", "payload_bytes", "fleet_bytes_per_step",
                   "delivered_fraction", "links_outside_range", "entropy", "explained_variance", *train.ACTION_SHARE_FIELDS,
-                  *TRAINING_FIELDS, "updates", "late_train_arrival"]
+                  *TRAINING_FIELDS, "updates", "late_train_arrival", "constant_twin", "constant_twin_episodes"]
         writer = csv.DictWriter(fh, fields)
         writer.writeheader()
         writer.writerows({k: r.get(k) for k in fields} for r in all_results)
@@ -933,12 +965,18 @@ def runs_table(results: list[dict], args: Args) -> str:
              value(r, "value_coeff", "g"), value(r, "gamma", "g"), r.get("reward") or "-",
              value(r, "trained_episodes", ","), value(r, "updates", ","), value(r, "arrival_rate", ".0f"),
              value(r, "collision_rate", ".0f"), value(r, "entropy", ".2f"), value(r, "explained_variance", ".2f"),
-             " / ".join(value(r, f, ".2f") for f in train.ACTION_SHARE_FIELDS)] for r in results]
+             " / ".join(value(r, f, ".2f") for f in train.ACTION_SHARE_FIELDS),
+             "-" if r.get("constant_twin") is None else f"{r['constant_twin']} {r['constant_twin_episodes']}/{r['episodes']}"]
+            for r in results]
     md = ["## Every evaluated run", "", "| run | lr (schedule) | batch / stream | streams | adv. norm | entropy coeff | value coeff | "
           "gamma | reward | episodes | updates | test arrival % | collision % | entropy | explained variance | "
-          "L / I / R / F / S |", "|" + "---|" * 16] + ["| " + " | ".join(row) + " |" for row in rows]
+          "L / I / R / F / S | constant twin |", "|" + "---|" * 17] + ["| " + " | ".join(row) + " |" for row in rows]
     md += ["", f"- {args.episodes} test episodes per run, env seeds {train.EVAL_SEED_OFFSET}+i; the settings are the "
-           "run's config.json (train.py's flags), updates its progress.csv", ""]
+           "run's config.json (train.py's flags), updates its progress.csv",
+           "- constant twin: the constant action that ends the most of the run's test episodes exactly as the run "
+           "does (same length, arrival, collision and team return on the same seed; evaluate.constant_twin); near "
+           f"{args.episodes}/{args.episodes}, the run drives as that constant action does and has learned nothing; "
+           "'-' where the scenario's references were not evaluated", ""]
     with open(os.path.join(args.results, "runs.md"), "w") as fh:
         fh.write("\n".join(md))
     return "\n".join(md)

@@ -276,6 +276,33 @@ def test_runs_md_lists_every_run_with_its_training_settings(tmp_path):
         assert next(csv.DictReader(fh))["batch_size"] == "25"
 
 
+def test_constant_twin_names_the_constant_action_a_run_drives_like(tmp_path):
+    """runs.md's constant twin: the constant action that ends the most test episodes exactly as the run
+    does (length, flags and team return on the same seeds), whatever the run's action shares say."""
+    def episodes(returns, steps=5):
+        return [{"arrived_all": False, "collided": True, "team_return": g, "steps": steps} for g in returns]
+
+    returns = [0.1 * i for i in range(100)]
+    refs = {("intersection", 6): {
+        "constant:FASTER": {**fake_reference("constant:FASTER", 6.0, "intersection"), "per_episode": episodes(returns)},
+        "constant:IDLE": {**fake_reference("constant:IDLE", 8.0, "intersection"),
+                          "per_episode": episodes(returns[:40] + [g + 0.5 for g in returns[40:]])},
+        "rule": {**fake_reference("rule", 97.0, "intersection"),  # ends every episode as the run: not a constant
+                 "per_episode": episodes(returns[:98] + [-1.0, -2.0])}}}
+    twin = {**fake_result("intersection", "ic3net", 0, 6.0, n_agents=6),
+            "per_episode": episodes(returns[:98] + [-1.0, -2.0])}
+    longer = {**fake_result("intersection", "ic3net", 1, 6.0, n_agents=6), "per_episode": episodes(returns, steps=6)}
+    elsewhere = {**fake_result("intersection", "ic3net", 2, 6.0, n_agents=8), "per_episode": episodes(returns)}
+    assert evaluate.constant_twin(twin, refs[("intersection", 6)]) == ("FASTER", 98, 100)
+    assert evaluate.constant_twin(longer, refs[("intersection", 6)]) == ("FASTER", 0, 100)  # the steps count
+    evaluate.make_tables([twin, longer, elsewhere], evaluate.Args(results=str(tmp_path)), refs)
+    rows = [line for line in (tmp_path / "runs.md").read_text().splitlines() if line.startswith("| intersection__")]
+    assert [row.rsplit("|", 2)[1].strip() for row in rows] == ["FASTER 98/100", "FASTER 0/100", "-"]  # n = 8: no refs
+    with open(tmp_path / "runs.csv") as fh:
+        assert [(r["constant_twin"], r["constant_twin_episodes"]) for r in csv.DictReader(fh)] == [
+            ("FASTER", "98"), ("FASTER", "0"), ("", "")]
+
+
 def test_tables_are_built_from_whatever_runs_exist(tmp_path):
     results = [fake_result("merge", "intnet", s, a) for s, a in ((0, 90.0), (1, 80.0))]
     results += [fake_result("merge", "intnet", 0, 50.0, horizon=4)]
