@@ -1221,8 +1221,19 @@ def smoothed_curve(progress: dict, metric: str, window: int, grid: np.ndarray) -
     return np.interp(grid, episodes, total / n)
 
 
-def plot_learning_curves(runs: list[dict], args: Args) -> list[str]:
-    """Figs. 4-5: team reward and success rate during training, mean +/- std across seeds."""
+def draw_references(ax, refs: dict, metric: str) -> None:
+    """The floor and the ceiling of a panel as horizontal lines: the best constant action (by arrival,
+    dotted) and the rule (dashed), their `metric` on the test seeds (floor_and_ceiling)."""
+    for name in floor_and_ceiling(refs):
+        value = refs[name].get(metric)
+        if value is not None:
+            ax.axhline(value, color="0.35", lw=1.0, ls=":" if name.startswith("constant:") else "--",
+                       label=REFERENCE_LABEL[name].strip("*") + " (test)")
+
+
+def plot_learning_curves(runs: list[dict], args: Args, references: Optional[dict] = None) -> list[str]:
+    """Figs. 4-5: team reward and success rate during training, mean +/- std across seeds, beside the
+    scenario's best constant action and rule on the test seeds (when `references` holds them)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -1247,6 +1258,8 @@ def plot_learning_curves(runs: list[dict], args: Args) -> list[str]:
                 mean, std = ys.mean(0), (ys.std(0, ddof=1) if len(ys) > 1 else np.zeros_like(grid))
                 ax.plot(grid, mean, label=f"{METHOD_LABEL[method]} (n={len(ys)})")
                 ax.fill_between(grid, np.clip(mean - std, *bounds), np.clip(mean + std, *bounds), alpha=0.25)
+            if ax.lines:  # floors and ceiling only beside learned curves
+                draw_references(ax, (references or {}).get((sc, default_n(sc)), {}), metric)
             ax.set_title(SCENARIO_LABEL[sc])
             ax.set_xlabel("training episodes")
             ax.set_ylabel(ylabel)
@@ -1264,8 +1277,10 @@ def plot_learning_curves(runs: list[dict], args: Args) -> list[str]:
     return written
 
 
-def plot_bars(results: list[dict], args: Args) -> list[str]:
-    """Fig. 6b (collision vs CAV count) and Fig. 8 (success vs H) from the evaluated runs."""
+def plot_bars(results: list[dict], args: Args, references: Optional[dict] = None) -> list[str]:
+    """Fig. 6b (collision vs CAV count) and Fig. 8 (success vs H) from the evaluated runs, beside the
+    best constant action and the rule on the same test seeds (when `references` holds them)."""
+    references = references or {}
     import matplotlib
 
     matplotlib.use("Agg")
@@ -1281,12 +1296,23 @@ def plot_bars(results: list[dict], args: Args) -> list[str]:
             mean = np.array([s[0] for s in stats if s[2]])
             std = np.nan_to_num(np.array([s[1] for s in stats if s[2]]))
             ax.errorbar(xs, mean, yerr=std, marker="o", capsize=3, label=METHOD_LABEL[method])
+    for kind, style in (("best constant", ":"), ("rule", "--")):  # per CAV count: its own floor and ceiling
+        points = []
+        for n in TABLE2_CAVS:
+            refs = references.get(("intersection", n), {})
+            names = [m for m in floor_and_ceiling(refs) if m.startswith("constant:") == (kind == "best constant")]
+            if names:
+                points.append((n, refs[names[0]]["collision_rate"], names[0]))
+        if points and ax.lines:
+            consts = sorted({name.split(":", 1)[-1] for _, _, name in points})
+            label = f"{kind} ({'/'.join(consts)}, test)" if kind == "best constant" else "rule (privileged, test)"
+            ax.plot([p[0] for p in points], [p[1] for p in points], color="0.35", lw=1.0, ls=style, label=label)
     ax.set_xlabel("number of CAVs")
     ax.set_ylabel("test collision rate (%)")
     ax.set_title("Fig. 6b: collision rate vs agent count (intersection)")
     ax.grid(alpha=0.3)
     if ax.lines:
-        ax.legend()
+        ax.legend(fontsize=8)
     fig.tight_layout()
     written.append(os.path.join(args.results, "fig6b_collision_vs_cavs.png"))
     fig.savefig(written[-1], dpi=110)
@@ -1299,7 +1325,9 @@ def plot_bars(results: list[dict], args: Args) -> list[str]:
     xs = [h for h, s in zip(FIG8_HORIZONS, stats) if s[2]]
     if xs:
         ax.errorbar(xs, [s[0] for s in stats if s[2]], yerr=np.nan_to_num([s[1] for s in stats if s[2]]),
-                    marker="o", capsize=3)
+                    marker="o", capsize=3, label="IntNet (mean ± std over seeds)")
+        draw_references(ax, references.get(("merge", default_n("merge")), {}), "arrival_rate")
+        ax.legend(fontsize=8)
     ax.set_xlabel("prediction horizon H")
     ax.set_ylabel("test success rate (%)")
     ax.set_title("Fig. 8: success vs horizon (lane merging)")
@@ -1581,7 +1609,15 @@ def main(argv=None) -> int:
         return 0
     # the learning curves and Fig. 7 show runs trained on the paper's lossless links, as the tables
     version_runs = [r for r in runs if run_key(r)["env_version"] == args.env_version and run_key(r)["train_channel"] == "none"]
-    written = plot_learning_curves(version_runs, args)
+    references = {}
+    if args.references and not args.plots_only:  # --plots-only stays cheap: its curves go without the lines
+        import policies
+
+        cells = [(sc, default_n(sc)) for sc in SCENARIO_LABEL] + [("intersection", n) for n in TABLE2_CAVS]
+        wanted = [(sc, n, name) for sc, n in dict.fromkeys(cells) for name in policies.policy_names()
+                  if name != "rule" or sc in policies.rule_policies()]
+        references = evaluate_references(wanted, args)
+    written = plot_learning_curves(version_runs, args, references)
     if not args.plots_only:
         results = []
         for run in runs:
@@ -1596,18 +1632,11 @@ def main(argv=None) -> int:
                   f"team return {result['team_return']:.2f}  density {density}  "
                   f"bytes/agent/step {result['payload_bytes']}  fleet bytes/step {result['fleet_bytes_per_step']:.0f}  "
                   f"({result['episodes']} episodes, {result['mode']}, trained {result['trained_episodes']} episodes)")
-        references = {}
-        if args.references:
-            import policies
-
-            cells = [(sc, default_n(sc)) for sc in SCENARIO_LABEL] + [("intersection", n) for n in TABLE2_CAVS]
-            wanted = [(sc, n, name) for sc, n in dict.fromkeys(cells) for name in policies.policy_names()
-                      if name != "rule" or sc in policies.rule_policies()]
-            references = evaluate_references(wanted, args)
+        if references:
             print(reference_table(references, args))
         print(make_tables(results, args, references))
         results = of_version(results, args.env_version)
-        written += plot_bars(results, args)
+        written += plot_bars(results, args, references)
         fig7_runs = [r for r in version_runs if os.path.exists(r["checkpoint"]) and run_key(r)["scenario"] == "intersection"
                      and run_key(r)["method"] == "intnet" and run_key(r)["n_agents"] == default_n("intersection")]
         fig7_runs.sort(key=lambda r: (not run_key(r)["scheduler"], run_key(r)["horizon"] != 2, run_key(r)["seed"]))

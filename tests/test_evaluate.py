@@ -303,6 +303,39 @@ def test_constant_twin_names_the_constant_action_a_run_drives_like(tmp_path):
             ("FASTER", "98"), ("FASTER", "0"), ("", "")]
 
 
+def test_figures_draw_the_best_constant_and_the_rule_beside_the_learned_points(tmp_path, monkeypatch):
+    """Figs. 6b and 8 carry the floor (best constant by arrival, dotted) and the ceiling (rule, dashed)
+    on the same test seeds: Fig. 8 as two levels, Fig. 6b as one point per CAV count."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    close = plt.close
+    monkeypatch.setattr(plt, "close", lambda fig=None: None)  # keep the figures to read their lines
+    refs = {("merge", 3): {"constant:LANE_LEFT": fake_reference("constant:LANE_LEFT", 12.0, "merge"),
+                           "constant:IDLE": fake_reference("constant:IDLE", 0.0, "merge"),
+                           "rule": fake_reference("rule", 97.0, "merge")}}
+    for n, (idle, rule) in {2: (67.0, 100.0), 6: (8.0, 97.0)}.items():
+        refs[("intersection", n)] = {"constant:IDLE": fake_reference("constant:IDLE", idle, "intersection"),
+                                     "constant:SLOWER": fake_reference("constant:SLOWER", 0.0, "intersection"),
+                                     "rule": fake_reference("rule", rule, "intersection")}
+    results = [fake_result("merge", "intnet", 0, 80.0, horizon=h) for h in (1, 2)]
+    results += [fake_result("intersection", "ic3net", 0, a, n_agents=n) for n, a in ((2, 90.0), (6, 6.0))]
+    before = set(plt.get_fignums())
+    evaluate.plot_bars(results, evaluate.Args(results=str(tmp_path)), refs)
+    fig6b, fig8 = [plt.figure(k) for k in sorted(set(plt.get_fignums()) - before)]
+    lines = {line.get_label(): (list(line.get_xdata()), list(line.get_ydata()), line.get_linestyle())
+             for line in fig8.axes[0].lines if not line.get_label().startswith("_")}
+    assert lines["always LANE_LEFT (test)"][1:] == ([12.0, 12.0], ":")  # the merge's best constant by arrival
+    assert lines["rule (privileged) (test)"][1:] == ([97.0, 97.0], "--")
+    lines = {line.get_label(): (list(line.get_xdata()), list(line.get_ydata()))
+             for line in fig6b.axes[0].lines if not line.get_label().startswith("_")}
+    assert lines["best constant (IDLE, test)"] == ([2, 6], [33.0, 92.0])  # collision % of always-IDLE per count
+    assert lines["rule (privileged, test)"] == ([2, 6], [0.0, 3.0])
+    close(fig6b), close(fig8)
+
+
 def test_tables_are_built_from_whatever_runs_exist(tmp_path):
     results = [fake_result("merge", "intnet", s, a) for s, a in ((0, 90.0), (1, 80.0))]
     results += [fake_result("merge", "intnet", 0, 50.0, horizon=4)]
