@@ -1296,19 +1296,20 @@ def plot_bars(results: list[dict], args: Args, references: Optional[dict] = None
             mean = np.array([s[0] for s in stats if s[2]])
             std = np.nan_to_num(np.array([s[1] for s in stats if s[2]]))
             ax.errorbar(xs, mean, yerr=std, marker="o", capsize=3, label=METHOD_LABEL[method])
-    floors, rules = [], []  # per CAV count its own floor (best constant by arrival) and ceiling (rule)
+    floors, floor_names, rules = [], set(), []  # per CAV count its own floor (best constant by arrival) and ceiling
     for n in TABLE2_CAVS:
         refs = references.get(("intersection", n), {})
         floor = best_constant(refs)
         if floor:
-            floors.append((n, refs[floor[0]]["collision_rate"], floor[0].split(":", 1)[1]))
+            floors.append((n, refs[floor[0]]["collision_rate"]))
+            floor_names.add(floor[0].split(":", 1)[1])
         if "rule" in refs:
-            rules.append((n, refs["rule"]["collision_rate"], None))
+            rules.append((n, refs["rule"]["collision_rate"]))
     if ax.lines:
-        for points, style, label in ((floors, ":", f"best constant ({'/'.join(sorted({p[2] for p in floors}))}, test)"),
+        for points, style, label in ((floors, ":", f"best constant ({'/'.join(sorted(floor_names))}, test)"),
                                      (rules, "--", "rule (privileged, test)")):
             if points:
-                ax.plot([p[0] for p in points], [p[1] for p in points], color="0.35", lw=1.0, ls=style, label=label)
+                ax.plot(*zip(*points), color="0.35", lw=1.0, ls=style, label=label)
     ax.set_xlabel("number of CAVs")
     ax.set_ylabel("test collision rate (%)")
     ax.set_title("Fig. 6b: collision rate vs agent count (intersection)")
