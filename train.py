@@ -1068,7 +1068,11 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
         bar.close()
         if not in_update:  # between updates the state is consistent: save it so --resume continues from here
             save_checkpoint(ckpt_path, checkpoint_payload())
-        print(f"\ntrain.py: interrupted at {progress['episodes']} episodes; checkpoint {ckpt_path} "
+            last_ckpt_episodes = progress["episodes"]
+        # A second signal mid-update leaves `progress` ahead of the file: name what --resume will really start from.
+        saved = (f"checkpoint {ckpt_path} holds {last_ckpt_episodes} episodes" if os.path.exists(ckpt_path)
+                 else "no checkpoint written yet")
+        print(f"\ntrain.py: interrupted at {progress['episodes']} episodes; {saved} "
               f"(continue with --resume {run_dir})", file=sys.stderr)
         status = EXIT_INTERRUPTED
     finally:

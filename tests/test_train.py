@@ -221,6 +221,29 @@ def test_ctrl_c_saves_a_resumable_checkpoint(tmp_path):
     ckpt = train.load_checkpoint(str(run_dir))
     rows = read_rows(run_dir)
     assert ckpt["progress"]["updates"] == len(rows) >= 2 and ckpt["episodes"] == int(rows[-1]["episodes"])
+    assert f"holds {ckpt['episodes']} episodes" in stderr  # the message names the checkpoint's count, not a guess
+
+
+def test_a_stop_mid_update_names_the_checkpoint_it_leaves(tmp_path, monkeypatch, capsys):
+    """A second Ctrl-C can land after an update has counted its episodes but before it is logged and saved:
+    the message must give the checkpoint's episode count (where --resume starts), not the unsaved one."""
+    calls = {"n": 0}
+    real_stats = train.update_stats
+
+    def stopped_in_third_update(rollout):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt  # after progress["episodes"] grew, before the row and the checkpoint
+        return real_stats(rollout)
+
+    monkeypatch.setattr(train, "update_stats", stopped_in_third_update)
+    status = train.main([*TINY, "--method", "nocomm", "--episodes", "100000", "--checkpoint-every", "1",
+                         "--out", str(tmp_path)])
+    stderr = capsys.readouterr().err
+    ckpt = train.load_checkpoint(str(tmp_path / "intersection__nocomm__0"))
+    reached = int(stderr.split("interrupted at ")[1].split()[0])
+    assert status == train.EXIT_INTERRUPTED and ckpt["progress"]["updates"] == 2
+    assert reached > ckpt["episodes"] and f"holds {ckpt['episodes']} episodes" in stderr, stderr
 
 
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
