@@ -683,10 +683,19 @@ def reference_names(references: dict) -> list[str]:
     return [n for n in REFERENCE_LABEL if n in present]
 
 
+# Ties between constant actions go to the one that changes least. On the intersection a lane change is a
+# no-op (each CAV follows its own route), so LANE_LEFT, IDLE and LANE_RIGHT drive alike and IDLE names them.
+TIE_ORDER = ("IDLE", "FASTER", "SLOWER", "LANE_LEFT", "LANE_RIGHT")
+
+
 def best_constant(refs: dict) -> Optional[tuple[str, float]]:
-    """(name, arrival %) of the constant action with the highest test arrival rate."""
+    """(name, arrival %) of the constant action with the highest test arrival rate (ties: TIE_ORDER)."""
+    def rank(name):
+        action = name.split(":", 1)[1]
+        return TIE_ORDER.index(action) if action in TIE_ORDER else len(TIE_ORDER)
+
     constants = [(name, r["arrival_rate"]) for name, r in refs.items() if name.startswith("constant:")]
-    return max(constants, key=lambda x: x[1]) if constants else None
+    return min(constants, key=lambda x: (-x[1], rank(x[0]))) if constants else None
 
 
 def floor_and_ceiling(refs: dict) -> list[str]:
@@ -1287,7 +1296,7 @@ def plot_bars(results: list[dict], args: Args, references: Optional[dict] = None
     import matplotlib.pyplot as plt
 
     written = []
-    fig, ax = plt.subplots(figsize=(5, 4))
+    fig, ax = plt.subplots(figsize=(5.5, 4.8))
     for method in ("intnet", "ic3net"):
         stats = [aggregate([r["collision_rate"] for r in select(results, scenario="intersection", method=method,
                                                                  n_agents=n, horizon=2, scheduler=True)]) for n in TABLE2_CAVS]
@@ -1314,8 +1323,8 @@ def plot_bars(results: list[dict], args: Args, references: Optional[dict] = None
     ax.set_ylabel("test collision rate (%)")
     ax.set_title("Fig. 6b: collision rate vs agent count (intersection)")
     ax.grid(alpha=0.3)
-    if ax.lines:
-        ax.legend(fontsize=8)
+    if ax.lines:  # below the axes: inside, it hid the rule's line at 5-10 CAVs
+        ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2)
     fig.tight_layout()
     written.append(os.path.join(args.results, "fig6b_collision_vs_cavs.png"))
     fig.savefig(written[-1], dpi=110)

@@ -217,6 +217,18 @@ def fake_reference(policy, arrival, scenario="highway"):
     return {**fake_result(scenario, policy, None, arrival), "run": f"reference:{policy}", "discounted_team_return": 1.0}
 
 
+def test_best_constant_is_the_highest_arrival_and_ties_go_to_the_action_that_changes_least():
+    """On the intersection LANE_LEFT, IDLE and LANE_RIGHT drive alike (one lane per route): the tie is
+    named IDLE; a strictly higher arrival rate wins whatever its name."""
+    refs = {f"constant:{a}": fake_reference(f"constant:{a}", 31.0, "intersection")
+            for a in ("LANE_LEFT", "IDLE", "LANE_RIGHT")}
+    refs["constant:SLOWER"] = fake_reference("constant:SLOWER", 0.0, "intersection")
+    assert evaluate.best_constant(refs) == ("constant:IDLE", 31.0)
+    refs["constant:LANE_RIGHT"] = fake_reference("constant:LANE_RIGHT", 32.0, "intersection")
+    assert evaluate.best_constant(refs) == ("constant:LANE_RIGHT", 32.0)
+    assert evaluate.best_constant({"rule": fake_reference("rule", 99.0)}) is None
+
+
 def test_learned_cell_that_does_not_beat_the_best_constant_is_flagged(tmp_path):
     """A learned highway cell at the best constant's arrival rate (or within its 95% interval) is
     marked; one clearly above is not; runs of another scenario version stay out of the tables."""
