@@ -720,7 +720,8 @@ def constant_twin(result: dict, refs: dict) -> Optional[tuple[str, int, int]]:
     as the run does (same_outcome, same env seeds), or None without constant-action references. A run
     whose twin matches nearly every episode drives as that constant action does: it has learned
     nothing, however its action shares look (an action that changes nothing, e.g. FASTER at the top
-    speed, looks different in the shares only)."""
+    speed, looks different in the shares only). Where no constant action ends a single episode as the
+    run does, the twin is "none" (naming the first of several 0-episode ties would suggest a likeness)."""
     mine = result.get("per_episode") or []
     best = None
     for name, ref in refs.items():
@@ -730,7 +731,7 @@ def constant_twin(result: dict, refs: dict) -> Optional[tuple[str, int, int]]:
         same = sum(same_outcome(a, b) for a, b in zip(mine, theirs))
         if best is None or same > best[1]:
             best = (name.split(":", 1)[1], same, len(mine))
-    return best
+    return ("none", 0, best[2]) if best and best[1] == 0 else best
 
 
 def reference_table(references: dict, args: Args) -> str:

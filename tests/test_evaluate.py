@@ -306,13 +306,13 @@ def test_constant_twin_names_the_constant_action_a_run_drives_like(tmp_path):
     longer = {**fake_result("intersection", "ic3net", 1, 6.0, n_agents=6), "per_episode": episodes(returns, steps=6)}
     elsewhere = {**fake_result("intersection", "ic3net", 2, 6.0, n_agents=8), "per_episode": episodes(returns)}
     assert evaluate.constant_twin(twin, refs[("intersection", 6)]) == ("FASTER", 98, 100)
-    assert evaluate.constant_twin(longer, refs[("intersection", 6)]) == ("FASTER", 0, 100)  # the steps count
+    assert evaluate.constant_twin(longer, refs[("intersection", 6)]) == ("none", 0, 100)  # the steps count
     evaluate.make_tables([twin, longer, elsewhere], evaluate.Args(results=str(tmp_path)), refs)
     rows = [line for line in (tmp_path / "runs.md").read_text().splitlines() if line.startswith("| intersection__")]
-    assert [row.rsplit("|", 2)[1].strip() for row in rows] == ["FASTER 98/100", "FASTER 0/100", "-"]  # n = 8: no refs
+    assert [row.rsplit("|", 2)[1].strip() for row in rows] == ["FASTER 98/100", "none 0/100", "-"]  # n = 8: no refs
     with open(tmp_path / "runs.csv") as fh:
         assert [(r["constant_twin"], r["constant_twin_episodes"]) for r in csv.DictReader(fh)] == [
-            ("FASTER", "98"), ("FASTER", "0"), ("", "")]
+            ("FASTER", "98"), ("none", "0"), ("", "")]
 
 
 def test_figures_draw_the_best_constant_and_the_rule_beside_the_learned_points(tmp_path, monkeypatch):
