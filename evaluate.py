@@ -236,6 +236,26 @@ def late_training_arrival(progress: Optional[dict], window: int = LATE_WINDOW,
     return float(np.sum(progress["arrival_rate"][late] * per_update[late]) / np.sum(per_update[late]))
 
 
+ONSET_ARRIVAL = 10.0  # %: the training arrival at which arrival_onset says a run has started to arrive
+
+
+def arrival_onset(progress: Optional[dict], threshold: float = ONSET_ARRIVAL, window: int = LATE_WINDOW,
+                  up_to: Optional[int] = None) -> Optional[int]:
+    """The training episode count at which a run started to arrive: the end of the first block of `window`
+    episodes ((0, window], (window, 2 window], ...) whose training arrival, each update weighted by its
+    episodes, reaches `threshold` %. None if none does up to `up_to` (default: the last row), or without a
+    progress.csv. Runs of one budget that start late have fewer episodes left to learn in."""
+    if progress is None:
+        return None
+    episodes, per_update = progress["episodes"], episodes_per_update(progress)
+    end = episodes[-1] if up_to is None else up_to
+    for lo in range(0, int(end), window):
+        block = (episodes > lo) & (episodes <= min(lo + window, end))
+        if block.any() and np.sum(progress["arrival_rate"][block] * per_update[block]) >= threshold * np.sum(per_update[block]):
+            return lo + window
+    return None
+
+
 def training_settings(run: dict, trained_episodes: Optional[int] = None) -> dict:
     """A run's learner settings (its config.json, through train.saved_args for runs saved before a
     field existed), its number of updates and its late training arrival (progress.csv, up to the
@@ -244,7 +264,8 @@ def training_settings(run: dict, trained_episodes: Optional[int] = None) -> dict
     progress = read_progress(run)
     return {**{k: getattr(args, k) for k in TRAINING_FIELDS},
             "updates": int(progress["update"][-1]) if progress is not None else None,
-            "late_train_arrival": late_training_arrival(progress, up_to=trained_episodes)}
+            "late_train_arrival": late_training_arrival(progress, up_to=trained_episodes),
+            "arrival_onset": arrival_onset(progress, up_to=trained_episodes)}
 
 
 def run_key(run: dict) -> dict:
@@ -953,7 +974,7 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
                   "eval_channel", "trained_episodes", "mode", "episodes", "eval_seeds", "arrival_rate", "collision_rate",
                   "team_return", "discounted_team_return", "graph_density", "payload_bytes", "fleet_bytes_per_step",
                   "delivered_fraction", "links_outside_range", "entropy", "explained_variance", *train.ACTION_SHARE_FIELDS,
-                  *TRAINING_FIELDS, "updates", "late_train_arrival", "constant_twin", "constant_twin_episodes"]
+                  *TRAINING_FIELDS, "updates", "late_train_arrival", "arrival_onset", "constant_twin", "constant_twin_episodes"]
         writer = csv.DictWriter(fh, fields)
         writer.writeheader()
         writer.writerows({k: r.get(k) for k in fields} for r in all_results)
@@ -975,14 +996,16 @@ def runs_table(results: list[dict], args: Args) -> str:
              value(r, "value_coeff", "g"), value(r, "gamma", "g"), r.get("reward") or "-",
              value(r, "trained_episodes", ","), value(r, "updates", ","), value(r, "arrival_rate", ".0f"),
              value(r, "collision_rate", ".0f"), value(r, "entropy", ".2f"), value(r, "explained_variance", ".2f"),
-             " / ".join(value(r, f, ".2f") for f in train.ACTION_SHARE_FIELDS),
+             " / ".join(value(r, f, ".2f") for f in train.ACTION_SHARE_FIELDS), value(r, "arrival_onset", ","),
              "-" if r.get("constant_twin") is None else f"{r['constant_twin']} {r['constant_twin_episodes']}/{r['episodes']}"]
             for r in results]
     md = ["## Every evaluated run", "", "| run | lr (schedule) | batch / stream | streams | adv. norm | entropy coeff | value coeff | "
           "gamma | reward | episodes | updates | test arrival % | collision % | entropy | explained variance | "
-          "L / I / R / F / S | constant twin |", "|" + "---|" * 17] + ["| " + " | ".join(row) + " |" for row in rows]
+          f"L / I / R / F / S | training arrival ≥ {ONSET_ARRIVAL:.0f}% from episode | constant twin |", "|" + "---|" * 18] + ["| " + " | ".join(row) + " |" for row in rows]
     md += ["", f"- {args.episodes} test episodes per run, env seeds {train.EVAL_SEED_OFFSET}+i; the settings are the "
            "run's config.json (train.py's flags), updates its progress.csv",
+           f"- training arrival ≥ {ONSET_ARRIVAL:.0f}% from episode: the end of the first block of {LATE_WINDOW:,} training "
+           "episodes whose arrival (progress.csv) reaches it (evaluate.arrival_onset); '-': none does",
            "- constant twin: the constant action that ends the most of the run's test episodes exactly as the run "
            "does (same length, arrival, collision and team return on the same seed; evaluate.constant_twin); near "
            f"{args.episodes}/{args.episodes}, the run drives as that constant action does and has learned nothing; "

@@ -379,6 +379,17 @@ def test_late_training_arrival_weights_the_last_updates_by_their_episodes():
     assert evaluate.late_training_arrival(None) is None
 
 
+def test_arrival_onset_is_the_first_block_of_training_episodes_that_arrives():
+    """Blocks of LATE_WINDOW episodes, each update weighted by its episodes: the first block at 10% or more."""
+    progress = {"episodes": np.array([4000.0, 5000.0, 7500.0, 10000.0, 12500.0]),
+                "arrival_rate": np.array([0.0, 60.0, 4.0, 4.0, 60.0])}
+    assert evaluate.arrival_onset(progress) == 5000  # (0 x 4000 + 60 x 1000) / 5000 = 12% in (0, 5000]
+    # not 5000 at 20% (unweighted, that block would be 30%): 60% in (10000, 12500], the last, partial block
+    assert evaluate.arrival_onset(progress, threshold=20.0) == 15000
+    assert evaluate.arrival_onset(progress, threshold=20.0, up_to=10000) is None  # the rows past the checkpoint stay out
+    assert evaluate.arrival_onset(progress, threshold=61.0) is None and evaluate.arrival_onset(None) is None
+
+
 def test_fig7_moments_entering_and_leaving():
     """Entering: the earliest step with the most possible links; leaving: the last with any."""
     possible_per_step = [2, 6, 6, 4, 2, 0]
