@@ -228,12 +228,16 @@ def late_training_arrival(progress: Optional[dict], window: int = LATE_WINDOW,
     a policy that still moves shows it as a gap between the two. None without a progress.csv."""
     if progress is None:
         return None
-    episodes, per_update = progress["episodes"], episodes_per_update(progress)
+    episodes = progress["episodes"]
     end = episodes[-1] if up_to is None else up_to
     late = (episodes > end - window) & (episodes <= end)
-    if not late.any():
-        return None
-    return float(np.sum(progress["arrival_rate"][late] * per_update[late]) / np.sum(per_update[late]))
+    return training_arrival(progress, late) if late.any() else None
+
+
+def training_arrival(progress: dict, rows: np.ndarray) -> float:
+    """Arrival % over the training episodes of progress.csv's `rows` (a mask), each update weighted by its episodes."""
+    per_update = episodes_per_update(progress)
+    return float(np.sum(progress["arrival_rate"][rows] * per_update[rows]) / np.sum(per_update[rows]))
 
 
 ONSET_ARRIVAL = 10.0  # %: the training arrival at which arrival_onset says a run has started to arrive
@@ -247,11 +251,11 @@ def arrival_onset(progress: Optional[dict], threshold: float = ONSET_ARRIVAL, wi
     progress.csv. Runs of one budget that start late have fewer episodes left to learn in."""
     if progress is None:
         return None
-    episodes, per_update = progress["episodes"], episodes_per_update(progress)
+    episodes = progress["episodes"]
     end = episodes[-1] if up_to is None else up_to
     for lo in range(0, int(end), window):
         block = (episodes > lo) & (episodes <= min(lo + window, end))
-        if block.any() and np.sum(progress["arrival_rate"][block] * per_update[block]) >= threshold * np.sum(per_update[block]):
+        if block.any() and training_arrival(progress, block) >= threshold:
             return lo + window
     return None
 
