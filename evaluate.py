@@ -228,16 +228,12 @@ def late_training_arrival(progress: Optional[dict], window: int = LATE_WINDOW,
     a policy that still moves shows it as a gap between the two. None without a progress.csv."""
     if progress is None:
         return None
-    episodes = progress["episodes"]
+    episodes, per_update = progress["episodes"], episodes_per_update(progress)
     end = episodes[-1] if up_to is None else up_to
     late = (episodes > end - window) & (episodes <= end)
-    return training_arrival(progress, late) if late.any() else None
-
-
-def training_arrival(progress: dict, rows: np.ndarray) -> float:
-    """Arrival % over the training episodes of progress.csv's `rows` (a mask), each update weighted by its episodes."""
-    per_update = episodes_per_update(progress)
-    return float(np.sum(progress["arrival_rate"][rows] * per_update[rows]) / np.sum(per_update[rows]))
+    if not late.any():
+        return None
+    return float(np.sum(progress["arrival_rate"][late] * per_update[late]) / np.sum(per_update[late]))
 
 
 ONSET_ARRIVAL = 10.0  # %: the training arrival at which arrival_onset says a run has started to arrive
@@ -251,13 +247,13 @@ def arrival_onset(progress: Optional[dict], threshold: float = ONSET_ARRIVAL, wi
     progress.csv. Runs of one budget that start late have fewer episodes left to learn in."""
     if progress is None:
         return None
-    episodes = progress["episodes"]
-    end = episodes[-1] if up_to is None else up_to
-    for lo in range(0, int(end), window):
-        block = (episodes > lo) & (episodes <= min(lo + window, end))
-        if block.any() and training_arrival(progress, block) >= threshold:
-            return lo + window
-    return None
+    episodes, per_update = progress["episodes"], episodes_per_update(progress)
+    rows = episodes <= (episodes[-1] if up_to is None else up_to)
+    block = ((episodes[rows] - 1) // window).astype(int)  # an update ending at episode e is in block ceil(e / window) - 1
+    arrived = np.bincount(block, weights=progress["arrival_rate"][rows] * per_update[rows])
+    played = np.bincount(block, weights=per_update[rows])
+    first = np.flatnonzero((played > 0) & (arrived >= threshold * played))
+    return int((first[0] + 1) * window) if first.size else None
 
 
 def training_settings(run: dict, trained_episodes: Optional[int] = None) -> dict:
