@@ -41,6 +41,7 @@ another), then the road's objects. Column names are the constants below.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -1860,6 +1861,14 @@ class EnvPyBatch(_EnvBatch):
 
 
 BACKENDS = {"engine": BatchedScenario, "highway-env": EnvPyBatch}
+
+
+def compiled_cache_exists() -> bool:
+    """Has numba cached this file's compiled functions (JIT cache=True, in __pycache__/engine.*.nbi)? A fresh
+    clone has not: the first run compiles them, about 30-50 s on a 2-core machine, then every run loads them."""
+    import glob
+
+    return bool(glob.glob(os.path.join(os.path.dirname(os.path.abspath(__file__)), "__pycache__", "engine.*.nbi")))
 
 
 def make_batch(backend: str, scenario: str, n_envs: int, seed: int | None = 0, episode_seed=None, **overrides):

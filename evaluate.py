@@ -50,6 +50,7 @@ import json
 import math
 import multiprocessing
 import os
+import signal
 import sys
 from dataclasses import dataclass
 from typing import Optional
@@ -76,8 +77,11 @@ SWEEP_DELAYS = "0,1,2"              # ... and delay d (steps)
 class Args:
     runs: str = "runs"
     """folder holding run folders (or one run folder); comma-separate several"""
-    results: str = "results"
-    """output folder of the tables, plots and GIFs"""
+    results: Optional[str] = None
+    """output folder of the tables, plots and GIFs (default: results/ inside the first --runs folder, e.g.
+    runs/results, so evaluating your own runs never touches the committed results/; the committed tables are
+    regenerated with --runs results/runs --results results). Reference-policy evaluations already cached in
+    the committed results/reference/ are reused"""
     episodes: int = 100
     """test episodes per run (the paper: 100)"""
     greedy: bool = False
@@ -104,9 +108,10 @@ class Args:
     """simulator of the test episodes: highway-env (env.py, the reference; default) | engine (engine.py,
     the same episodes compiled, faster; its evaluations are cached apart). Rendering uses env.py"""
     references: bool = True
-    """add the reference rows (each constant action, uniform random, the privileged rule policy of
-    policies.py) to Tables I and II, evaluated on the same test seeds (cached under --results);
-    --no-references skips them"""
+    """evaluate the reference policies (each constant action, uniform random, the privileged rule policy of
+    policies.py) on the same test seeds for the scenarios and CAV counts of the evaluated runs, cached under
+    --results/reference, and print them beside every run (its verdict against the best constant action) and in
+    Tables I and II; --no-references skips them: faster, but no floors, no verdicts, no constant twins"""
     mixed_learners: bool = False
     """allow one table cell to hold runs trained with different learner settings (a comparison of settings,
     as results/candidates: read its runs.csv, not the cell tables); default: refuse such a set of runs"""
@@ -186,7 +191,21 @@ def parse_args(argv=None) -> Args:
     for path in args.runs.split(",") if args.method is None else []:
         if not os.path.isdir(path):
             parser.error(f"--runs {path}: no such folder")
+    if args.results is None:
+        args.results = default_results(args.runs)
     return args
+
+
+COMMITTED_RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+"""The tables and figures the repository ships; written only when --results names this folder."""
+
+
+def default_results(runs: str) -> str:
+    """results/ inside the first --runs folder (beside the run folders; the parent of a single run folder)."""
+    root = runs.split(",")[0]
+    if os.path.exists(os.path.join(root, "config.json")):
+        root = os.path.dirname(os.path.normpath(root)) or "."
+    return os.path.join(root, "results")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -211,7 +230,8 @@ def find_runs(roots: str, only: Optional[str] = None) -> list[dict]:
     return runs
 
 
-TRAINING_FIELDS = ("lr", "lr_schedule", "batch_size", "streams", "advantage_norm", "entropy_coeff", "value_coeff", "gamma", "reward")
+TRAINING_FIELDS = ("lr", "lr_schedule", "batch_size", "streams", "advantage_norm", "entropy_coeff", "value_coeff", "gamma", "reward",
+                   "algo", "gae_lambda", "critic")
 """The learner settings listed beside each run in runs.csv / runs.md (train.Args fields)."""
 
 
@@ -231,7 +251,7 @@ def late_training_arrival(progress: Optional[dict], window: int = LATE_WINDOW,
     episodes, per_update = progress["episodes"], episodes_per_update(progress)
     end = episodes[-1] if up_to is None else up_to
     late = (episodes > end - window) & (episodes <= end)
-    if not late.any():
+    if not late.any() or end < window:  # a run shorter than the window has no "last 5k episodes" ("-")
         return None
     return float(np.sum(progress["arrival_rate"][late] * per_update[late]) / np.sum(per_update[late]))
 
@@ -253,7 +273,8 @@ def arrival_onset(progress: Optional[dict], threshold: float = ONSET_ARRIVAL, wi
     arrived = np.bincount(block, weights=progress["arrival_rate"][rows] * per_update[rows])
     played = np.bincount(block, weights=per_update[rows])
     first = np.flatnonzero((played > 0) & (arrived >= threshold * played))
-    return int((first[0] + 1) * window) if first.size else None
+    # the end of that block: window x its number, or the run's last episode for a run that ends inside it
+    return int(min((first[0] + 1) * window, episodes[rows][-1])) if first.size else None
 
 
 def training_settings(run: dict, trained_episodes: Optional[int] = None) -> dict:
@@ -347,6 +368,7 @@ def evaluate_run(run: dict, args: Args, channel: Optional[dict] = None) -> dict:
     channel: the V2V channel to evaluate under (channel_* fields of intnet.IntNetConfig), default
     eval_channel(args); it replaces whatever channel the run was trained with, weights unchanged."""
     import channel as channel_module
+    from tqdm import tqdm
 
     channel = eval_channel(args) if channel is None else channel
     label = channel_module.channel_label(channel["channel_loss"], channel["channel_delay"], channel["channel_model"],
@@ -365,23 +387,22 @@ def evaluate_run(run: dict, args: Args, channel: Optional[dict] = None) -> dict:
     spec = {**spec, "backend": args.backend}
     cfg = {**cfg, **channel}  # older checkpoints have no channel fields: IntNetConfig's defaults are "no channel"
     tasks = [(i, args.greedy) for i in range(args.episodes)]
+    bar = dict(total=len(tasks), unit="ep", desc=run["name"], dynamic_ncols=True, leave=False)
     if args.workers == 1:
         env, model = train.build_env_and_model(method, spec, cfg, state)
-        episodes = [train.run_episode(env, model, *train.eval_seeds(i), greedy=args.greedy) for i, _ in tasks]
+        episodes = [train.run_episode(env, model, *train.eval_seeds(i), greedy=args.greedy) for i, _ in tqdm(tasks, **bar)]
         env.close()
     else:
         workers = min(args.workers or train.available_cores(), args.episodes)
         with multiprocessing.get_context("spawn").Pool(workers, initializer=train.init_worker,
                                                        initargs=(method, spec, cfg, state)) as pool:
-            episodes = pool.map(train.eval_episode, tasks, chunksize=1)
+            episodes = list(tqdm(pool.imap(train.eval_episode, tasks, chunksize=1), **bar))
     reward_type = run["config"].get("reward_type", "team")
     result = {"run": run["name"], **run_key(run), "eval_channel": label, **channel, "trained_episodes": trained,
               **summarise(episodes, args, reward_type=reward_type, gamma=run["config"]["args"]["gamma"],
                           env_version=run_key(run)["env_version"]),
               "checkpoint_sha256": digest, "format": EVAL_FORMAT}
-    with open(cache + ".tmp", "w") as fh:
-        json.dump(result, fh)
-    os.replace(cache + ".tmp", cache)
+    write_json(cache, result)
     return result
 
 
@@ -488,42 +509,81 @@ def source_fingerprint() -> str:
     return digest.hexdigest()[:16]
 
 
+def reference_cache(results: str, scenario: str, n: int, name: str, args: Args) -> str:
+    stem = f"{args.env_version}_{scenario}-n{n}__{name.replace(':', '-')}_{args.episodes}"
+    stem += "" if args.backend == "highway-env" else f"_{args.backend}"
+    return os.path.join(results, "reference", stem + ".json")
+
+
+def cached_reference(scenario: str, n: int, name: str, args: Args, fingerprint: str) -> Optional[dict]:
+    """A reference evaluation cached under --results, else in the committed results/reference/ (read only),
+    if it was made from today's env.py, policies.py and rules.py; None otherwise (or with --force)."""
+    if args.force:
+        return None
+    for folder in dict.fromkeys([args.results, COMMITTED_RESULTS]):
+        path = reference_cache(folder, scenario, n, name, args)
+        if os.path.exists(path):
+            with open(path) as fh:
+                cached = json.load(fh)
+            if cached.get("source") == fingerprint:
+                return cached
+    return None
+
+
+def ignore_sigint() -> None:
+    """Pool initializer: Ctrl-C is the main process's to handle (it keeps what is cached, one line)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def evaluate_references(wanted: list[tuple[str, int, str]], args: Args) -> dict:
     """Reference policies on the args.episodes test episodes of each (scenario, CAV count, policy)
-    in `wanted`, all in one worker pool; cached under <results>/reference/ and keyed by the sources
-    of env.py, policies.py and rules.py. -> {(scenario, n): {policy: result}}"""
+    in `wanted`, in one worker pool with a progress bar; each is cached under <results>/reference/ as
+    soon as its episodes are played (a Ctrl-C keeps those), keyed by the sources of env.py, policies.py
+    and rules.py. -> {(scenario, n): {policy: result}}"""
+    from tqdm import tqdm
+
     fingerprint = source_fingerprint()
     out, todo = {}, []
     for scenario, n, name in wanted:
-        stem = f"{args.env_version}_{scenario}-n{n}__{name.replace(':', '-')}_{args.episodes}"
-        stem += "" if args.backend == "highway-env" else f"_{args.backend}"
-        cache = os.path.join(args.results, "reference", stem + ".json")
-        if not args.force and os.path.exists(cache):
-            with open(cache) as fh:
-                cached = json.load(fh)
-            if cached.get("source") == fingerprint:
-                out.setdefault((scenario, n), {})[name] = cached
-                continue
-        todo.append((scenario, n, name, cache))
-    tasks = [(sc, n, args.env_version, name, i, args.backend) for sc, n, name, _ in todo for i in range(args.episodes)]
-    if tasks:
-        workers = min(args.workers or train.available_cores(), len(tasks))
-        if workers == 1:
-            episodes = [reference_episode(t) for t in tasks]
+        cached = cached_reference(scenario, n, name, args, fingerprint)
+        if cached is not None:
+            out.setdefault((scenario, n), {})[name] = cached
         else:
-            with multiprocessing.get_context("spawn").Pool(workers) as pool:
-                episodes = pool.map(reference_episode, tasks, chunksize=4)
-        for k, (scenario, n, name, cache) in enumerate(todo):
-            result = {"run": f"reference:{name}", "scenario": scenario, "method": name, "seed": None, "n_agents": n,
-                      "horizon": None, "scheduler": None, "env_version": args.env_version, "trained_episodes": 0,
-                      **summarise(episodes[k * args.episodes: (k + 1) * args.episodes], args, gamma=args.gamma),
-                      "source": fingerprint}
-            os.makedirs(os.path.dirname(cache), exist_ok=True)
-            with open(cache + ".tmp", "w") as fh:
-                json.dump(result, fh)
-            os.replace(cache + ".tmp", cache)
-            out.setdefault((scenario, n), {})[name] = result
+            todo.append((scenario, n, name))
+    if not todo:
+        return out
+    cells = ", ".join(f"{sc} n={n}" for sc, n in dict.fromkeys((sc, n) for sc, n, _ in todo))
+    print(f"reference policies: {len(todo)} to evaluate ({cells}), {args.episodes} test episodes each; "
+          f"cached under {os.path.join(args.results, 'reference')}", file=sys.stderr)
+    tasks = [(sc, n, args.env_version, name, i, args.backend) for sc, n, name in todo for i in range(args.episodes)]
+    workers = min(args.workers or train.available_cores(), len(tasks))
+    pool = None if workers == 1 else multiprocessing.get_context("spawn").Pool(workers, initializer=ignore_sigint)
+    try:
+        stream = map(reference_episode, tasks) if pool is None else pool.imap(reference_episode, tasks, chunksize=4)
+        episodes, done = [], 0
+        for episode in tqdm(stream, total=len(tasks), unit="ep", desc="reference policies", dynamic_ncols=True):
+            episodes.append(episode)
+            if len(episodes) == args.episodes:  # one reference policy done: cache it now
+                scenario, n, name = todo[done]
+                done += 1
+                result = {"run": f"reference:{name}", "scenario": scenario, "method": name, "seed": None, "n_agents": n,
+                          "horizon": None, "scheduler": None, "env_version": args.env_version, "trained_episodes": 0,
+                          **summarise(episodes, args, gamma=args.gamma), "source": fingerprint}
+                write_json(reference_cache(args.results, scenario, n, name, args), result)
+                out.setdefault((scenario, n), {})[name] = result
+                episodes = []
+    finally:
+        if pool is not None:
+            pool.terminate()
     return out
+
+
+def write_json(path: str, payload: dict) -> None:
+    """Atomic JSON write (a temporary file, then os.replace): a kill never leaves half a cache."""
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    with open(path + ".tmp", "w") as fh:
+        json.dump(payload, fh)
+    os.replace(path + ".tmp", path)
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -543,7 +603,7 @@ def beats_floor(runs: list[dict], floor: float) -> Optional[bool]:
         return None
     flags = [p["arrived_all"] for r in runs for p in r["per_episode"]]
     low, _ = wilson_interval(int(sum(flags)), len(flags))
-    return low > floor
+    return bool(low > floor)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1044,11 +1104,16 @@ def paper_value(printed: str) -> tuple[float, float]:
     return float(mean), float(std)
 
 
+def budget_text(episodes: int) -> str:
+    """A training budget as the tables print it: exact below 10,000 episodes (528, 2,179), in thousands above."""
+    return f"{episodes:,}" if episodes < 10_000 else f"{episodes / 1000:.0f}k"
+
+
 def measured(runs: list[dict], metric: str, digits: int = 1) -> dict:
     """Our cell: mean, std, CI, n, budgets, and its text as the tables print it."""
     stat = stat_row({}, runs, metric)
     budgets = sorted({r["trained_episodes"] for r in runs})
-    low_k, high_k = (f"{budgets[0] / 1000:.0f}k", f"{budgets[-1] / 1000:.0f}k") if budgets else ("-", "-")
+    low_k, high_k = (budget_text(budgets[0]), budget_text(budgets[-1])) if budgets else ("-", "-")
     budget = low_k if low_k == high_k else f"{low_k}-{high_k}"
     return {"mean": stat["mean"], "std": stat["std"], "low": stat["ci95_low"], "high": stat["ci95_high"],
             "n": stat["n_seeds"], "budget": budget, "text": stat_text(stat, digits)}
@@ -1609,9 +1674,50 @@ def channel_sweep(runs: list[dict], args: Args) -> list[str]:
     return [stem + ".png", stem + ".csv", stem + ".md"]
 
 
+def run_line(result: dict, refs: dict) -> str:
+    """One line per evaluated run with its verdict: test arrival and collision beside the best constant
+    action's and the rule's on the same test seeds; a † when the lower end of its 95% (Wilson) interval
+    does not exceed the best constant action's arrival (beats_floor), with its constant twin."""
+    line = f"{result['run']}: arrival {result['arrival_rate']:.1f}%  collision {result['collision_rate']:.1f}%"
+    floor = best_constant(refs)
+    if floor is not None:
+        f = refs[floor[0]]
+        line += f"  | always {floor[0].split(':', 1)[1]} (best constant) {f['arrival_rate']:.0f}% / {f['collision_rate']:.0f}%"
+    if "rule" in refs:
+        line += f"  | rule {refs['rule']['arrival_rate']:.0f}% / {refs['rule']['collision_rate']:.0f}%"
+    beats = beats_floor([result], floor[1]) if floor is not None else None
+    if beats is True:
+        line += "  -> beats the best constant action"
+    elif beats is False:
+        twin = constant_twin(result, refs)
+        line += f"  -> † does not beat always {floor[0].split(':', 1)[1]} beyond its 95% interval"
+        line += f" (constant twin {twin[0]} {twin[1]}/{twin[2]})" if twin else ""
+    else:
+        line += "  (no references evaluated: no verdict)"
+    density = "-" if result["graph_density"] is None else f"{result['graph_density']:.2f}"
+    return (line + f"\n    team return {result['team_return']:.2f}  density {density}  bytes/agent/step "
+            f"{result['payload_bytes']}  ({result['episodes']} episodes, {result['mode']}, trained "
+            f"{result['trained_episodes']:,} episodes)")
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     torch.set_num_threads(1)  # B = 1 rollouts: extra threads only add overhead
+    try:
+        return evaluate_main(args)
+    except KeyboardInterrupt:
+        print(f"\nevaluate.py: interrupted; every evaluation finished so far is cached (run folders, "
+              f"{os.path.join(args.results, 'reference')}): the same command continues from there", file=sys.stderr)
+        return 130
+
+
+def evaluate_main(args: Args) -> int:
+    if args.method is None:
+        runs = find_runs(args.runs, args.only)
+        if not runs:
+            print(f"evaluate.py: error: no run folders (config.json) under {args.runs}"
+                  f"{f' matching --only {args.only}' if args.only else ''}; nothing written", file=sys.stderr)
+            return train.EXIT_BAD_ARGS
     os.makedirs(args.results, exist_ok=True)
     if args.method is not None:  # one reference policy on one scenario
         n = args.n_agents or default_n(args.scenario)
@@ -1620,10 +1726,7 @@ def main(argv=None) -> int:
               f"collision {r['collision_rate']:.1f}%  team return {r['team_return']:.2f}  discounted "
               f"{r['discounted_team_return']:.3f}  ({r['episodes']} episodes)")
         return 0
-    runs = find_runs(args.runs, args.only)
     check_one_learner_per_cell(runs, args.mixed_learners)
-    if not runs:
-        print(f"evaluate.py: no run folders (config.json) under {args.runs}", file=sys.stderr)
     if args.channel_sweep:  # the robustness figure only; the tables are not rewritten
         written = channel_sweep(runs, args)
         print("wrote:", *written, sep="\n  ")
@@ -1649,8 +1752,10 @@ def main(argv=None) -> int:
     if args.references and not args.plots_only:  # --plots-only stays cheap: its curves go without the lines
         import policies
 
-        cells = [(sc, default_n(sc)) for sc in SCENARIO_LABEL] + [("intersection", n) for n in TABLE2_CAVS]
-        wanted = [(sc, n, name) for sc, n in dict.fromkeys(cells) for name in policies.policy_names()
+        # the references of the scenarios and CAV counts of the runs evaluated, no others
+        cells = sorted({(run_key(r)["scenario"], run_key(r)["n_agents"]) for r in runs
+                        if run_key(r)["env_version"] == args.env_version})
+        wanted = [(sc, n, name) for sc, n in cells for name in policies.policy_names()
                   if name != "rule" or sc in policies.rule_policies()]
         references = evaluate_references(wanted, args)
     written = plot_learning_curves(version_runs, args, references)
@@ -1663,14 +1768,13 @@ def main(argv=None) -> int:
             result = evaluate_run(run, args)
             result = {**result, **training_settings(run, result["trained_episodes"])}
             results.append(result)
-            density = "-" if result["graph_density"] is None else f"{result['graph_density']:.2f}"
-            print(f"{run['name']}: arrival {result['arrival_rate']:.1f}%  collision {result['collision_rate']:.1f}%  "
-                  f"team return {result['team_return']:.2f}  density {density}  "
-                  f"bytes/agent/step {result['payload_bytes']}  fleet bytes/step {result['fleet_bytes_per_step']:.0f}  "
-                  f"({result['episodes']} episodes, {result['mode']}, trained {result['trained_episodes']} episodes)")
         if references:
             print(reference_table(references, args))
         print(make_tables(results, args, references))
+        print("\nEvery run against the floors (same test seeds):")
+        for result in results:
+            key = (result["scenario"], result["n_agents"])
+            print(run_line(result, references.get(key, {}) if result.get("env_version") == args.env_version else {}))
         results = of_version(results, args.env_version)
         written += plot_bars(results, args, references)
         fig7_runs = [r for r in version_runs if os.path.exists(r["checkpoint"]) and run_key(r)["scenario"] == "intersection"

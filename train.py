@@ -41,6 +41,7 @@ Implementation details (paper Table V and IC3Net/MAGIC, whose trainer IntNet bui
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import dataclasses
 import functools
@@ -73,6 +74,8 @@ SCENARIO_NAMES = ("highway", "intersection", "merge", "highway-far")  # env.SCEN
 HORIZONS = range(1, 7)  # Fig. 8 explores H = 1..6
 OPTIMIZERS = ("rmsprop", "adam")
 REWARDS = ("method", "team", "individual")
+ALGOS = ("a2c", "ppo")  # learner.ALGOS (not imported here: keeps --help light)
+CRITICS = ("shared", "central")  # learner.CRITICS
 LR_SCHEDULES = ("constant", "linear")
 CHANNEL_MODELS = ("independent", "gilbert")  # channel.CHANNEL_MODELS (not imported here: keeps --help light)
 ENV_VERSIONS = ("v2", "v1")  # env.VERSIONS (not imported here: env.py pulls in highway-env)
@@ -146,6 +149,23 @@ class Args:
     table_v: bool = False
     """train with the paper's Table V settings instead of this project's defaults (README "What a learner
     needs"): --lr 1e-4 --batch-size 200 --no-advantage-norm --entropy-coeff 0; flags given explicitly still win"""
+    algo: str = "a2c"
+    """update rule: a2c (Eq. 7: one gradient step per rollout, the paper's) | ppo (PPO's clipped surrogate,
+    --ppo-epochs passes over each rollout in --ppo-minibatches slices of streams; learner.py, not in the
+    paper; run name suffix -ppo)"""
+    gae_lambda: float = 1.0
+    """lambda of GAE(lambda) advantages (learner.gae_advantages); 1 = Eq. (7)'s Monte-Carlo A = R - V
+    (the paper); below 1 bootstraps from the critic (run name suffix -gae<lambda>)"""
+    critic: str = "shared"
+    """shared (Fig. 2: the value is a linear head beside the policy's) | central (MAPPO's centralised value
+    at training time: an MLP of its own on the agent's and the other CAVs' observations, learner.CentralCritic;
+    the policy still acts on what it observes and hears; run name suffix -central)"""
+    ppo_epochs: int = 4
+    """--algo ppo: passes over each rollout"""
+    ppo_minibatches: int = 4
+    """--algo ppo: each pass splits the streams into this many slices, one gradient step each"""
+    ppo_clip: float = 0.2
+    """--algo ppo: epsilon of the clipped ratio pi / pi_old"""
     obs_loss_coeff: float = 1.0
     """weight of the observation-prediction loss Eq. (6) when the model predicts (IntNet)"""
     max_grad_norm: float = 0.0
@@ -229,7 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=f"Training episode k uses the env seed drawn from SeedSequence([seed, k]) (env seeds "
         f"< 10**9); evaluate.py uses env seeds >= {EVAL_SEED_OFFSET}, so the two never overlap.",
         choices={"scenario": SCENARIO_NAMES, "method": tuple(METHODS), "horizon": tuple(HORIZONS), "optimizer": OPTIMIZERS, "reward": REWARDS, "lr_schedule": LR_SCHEDULES,
-                 "env_version": ENV_VERSIONS, "channel_model": CHANNEL_MODELS, "backend": BACKENDS},
+                 "env_version": ENV_VERSIONS, "channel_model": CHANNEL_MODELS, "backend": BACKENDS,
+                 "algo": ALGOS, "critic": CRITICS},
     )
 
 
@@ -247,7 +268,7 @@ def parse_args(argv=None) -> tuple[Args, set]:
         args = dataclasses.replace(args, **{k: v for k, v in TABLE_V_SETTINGS.items() if k not in explicit})
         explicit = (explicit - {"table_v"}) | set(TABLE_V_SETTINGS)
     problems = []
-    for name in ("episodes", "batch_size", "streams", "checkpoint_every"):
+    for name in ("episodes", "batch_size", "streams", "checkpoint_every", "ppo_epochs", "ppo_minibatches"):
         if getattr(args, name) <= 0:
             problems.append(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(args, name)}")
     if args.learner_threads < 0:
@@ -258,6 +279,13 @@ def parse_args(argv=None) -> tuple[Args, set]:
         problems.append(f"--lr must be positive, got {args.lr}")
     if not 0.0 <= args.gamma <= 1.0:
         problems.append(f"--gamma must be in [0, 1], got {args.gamma}")
+    if not 0.0 <= args.gae_lambda <= 1.0:
+        problems.append(f"--gae-lambda must be in [0, 1] (1 = Monte-Carlo returns, Eq. 7), got {args.gae_lambda}")
+    if not 0.0 < args.ppo_clip < 1.0:
+        problems.append(f"--ppo-clip must be in (0, 1), got {args.ppo_clip}")
+    if args.algo == "ppo" and args.ppo_minibatches > args.streams:
+        problems.append(f"--ppo-minibatches {args.ppo_minibatches} must not exceed --streams {args.streams} "
+                        f"(each slice holds whole streams)")
     problems += channel_problems(args.channel_loss, args.channel_delay, args.channel_model, args.channel_burst_length)
     if problems:
         parser.error("; ".join(problems))
@@ -545,6 +573,7 @@ def collect_rollout(envs, model, quota: int) -> dict:
       cav_rewards (B, T, N)  every CAV's reward, arrived ones included; team_reward (B, T)
       tail_steps, tail_reward (B, T)   skipped steps of an all-arrived end (env.py v2) and their reward
       comm_mask (B, T, N, N); adjacency (B, T, R, N, N) links used
+      draws                  {key: (B, T, ...)} every random draw of the model (out.draws), to replay it
       episodes               env.py episode metrics of every episode that ended; env_steps (int)
     """
     B, N = envs.n_envs, envs.n_agents
@@ -553,7 +582,7 @@ def collect_rollout(envs, model, quota: int) -> dict:
     obs = torch.from_numpy(envs.obs.copy())
     steps = np.zeros(B, dtype=np.int64)
     running = np.ones(B, dtype=bool)
-    record, outputs, episodes = {}, {"log_prob": [], "entropy": [], "value": [], "predicted": []}, []
+    record, outputs, episodes, drawn = {}, {"log_prob": [], "entropy": [], "value": [], "predicted": []}, [], []
 
     def keep(key, value):
         record.setdefault(key, []).append(value)
@@ -583,6 +612,7 @@ def collect_rollout(envs, model, quota: int) -> dict:
         keep("comm_mask", comm & running[:, None, None])
         adjacency = [a.detach().numpy() > 0.5 for a in out.adjacency]
         keep("adjacency", np.stack(adjacency, 1) if adjacency else np.zeros((B, 0, N, N), dtype=bool))
+        drawn.append(out.draws)  # to replay the step exactly (learner.replay_rollout, --algo ppo)
         episodes += [metrics for _, metrics in res.episodes]
         steps += running
         running &= ~(res.done & (steps >= quota))
@@ -593,6 +623,7 @@ def collect_rollout(envs, model, quota: int) -> dict:
     for key in ("log_prob", "entropy", "value"):
         rollout[key] = torch.stack(outputs[key], dim=1)
     rollout["predicted"] = torch.stack(outputs["predicted"], dim=1) if outputs["predicted"] else None
+    rollout["draws"] = {k: torch.stack([torch.as_tensor(d[k]) for d in drawn], dim=1).detach() for k in drawn[0]}
     rollout["episodes"], rollout["env_steps"] = episodes, int(steps.sum())
     return rollout
 
@@ -625,24 +656,33 @@ def credited_returns(rewards, active, running, tail_steps, tail_reward, gamma: f
     """
     import intnet
 
+    rewards, mask = credited_rewards(rewards, active, running, tail_steps, tail_reward, gamma, credit)
+    return intnet.discounted_returns(rewards, mask, gamma, ends)
+
+
+def credited_rewards(rewards, active, running, tail_steps, tail_reward, gamma: float, credit: str = "episode"):
+    """The per-step rewards whose discounted sum credited_returns takes, and its mask: -> (B, T, N) x 2.
+    credit="episode": every step of the episode, the skipped tail folded into the last step's reward;
+    credit="own": the agent's own acting steps."""
     if credit == "own":
         mask = active.float()
-        return intnet.discounted_returns(rewards * mask, mask, gamma, ends)
+        return rewards * mask, mask
     mask = running.float()[:, :, None].expand_as(rewards)
     # The skipped steps enter as a terminal value folded into the last step's reward:
     # R_{T-1} = r_{T-1} + gamma * V_tail, exactly as if the episode had run on to the step limit.
     rewards = rewards + gamma * tail_value(tail_steps, tail_reward, gamma)[:, :, None]
-    return intnet.discounted_returns(rewards * mask, mask, gamma, ends)
+    return rewards * mask, mask
 
 
-def episode_returns(batch: dict, reward_type: str, env_version: str, gamma: float):
+def episode_returns(batch: dict, reward_type: str, env_version: str, gamma: float, with_rewards: bool = False):
     """The returns R_i^t the trainer credits to each action (Eq. 7), for a rollout (streams of
     episodes back to back, collect_rollout) or one recorded episode with a leading row axis.
 
     Which reward: "team" = infos["team_reward"] broadcast to every agent; "individual" = each
     agent's own, i.e. the PettingZoo rewards under v1 and every CAV's reward, arrived ones
     included, under v2. Which credit rule: v1 stops at the agent's own end, v2 runs to the
-    episode's end (credited_returns). -> (B, T, N)
+    episode's end (credited_returns). -> (B, T, N); with_rewards: (returns, the per-step rewards they
+    sum, credited_rewards), for GAE.
     """
     active = batch["active"]
     if reward_type == "team":  # cooperative team reward, broadcast to every agent
@@ -652,8 +692,12 @@ def episode_returns(batch: dict, reward_type: str, env_version: str, gamma: floa
     else:  # per-agent rewards of every CAV, arrived ones included (they keep earning)
         rewards = batch["cav_rewards"]
     credit = "own" if env_version == "v1" else "episode"
-    return credited_returns(rewards, active, batch["running"], batch["tail_steps"], batch["tail_reward"], gamma, credit,
-                            batch.get("ends"))
+    returns = credited_returns(rewards, active, batch["running"], batch["tail_steps"], batch["tail_reward"], gamma,
+                               credit, batch.get("ends"))
+    if with_rewards:
+        return returns, credited_rewards(rewards, active, batch["running"], batch["tail_steps"], batch["tail_reward"],
+                                         gamma, credit)[0]
+    return returns
 
 
 def explained_variance(value, returns, mask) -> float:
@@ -666,23 +710,106 @@ def explained_variance(value, returns, mask) -> float:
     return float(1.0 - (r - v).var() / r.var())
 
 
-def compute_losses(rollout: dict, reward_type: str, args: Args) -> dict:
+def compute_losses(rollout: dict, reward_type: str, args: Args, critic=None, max_steps: int = 0) -> dict:
     """Eq. (7) actor-critic loss (+ Eq. (6) observation-prediction loss when the model predicts),
-    on a rollout of collect_rollout (or any dict with its keys)."""
+    on a rollout of collect_rollout (or any dict with its keys).
+
+    With --gae-lambda < 1 the R of Eq. (7) is the lambda-return A_gae + V (learner.gae_advantages), so
+    R - V is the GAE advantage; with --critic central, V is the centralised critic's (learner.py)."""
     import intnet
+    import learner
 
     mask = rollout["active"].float()
-    returns = episode_returns(rollout, reward_type, args.env_version, args.gamma)
-    ac_loss = intnet.actor_critic_loss(rollout["log_prob"], rollout["value"], returns, mask, args.value_coeff,
+    returns, rewards = episode_returns(rollout, reward_type, args.env_version, args.gamma, with_rewards=True)
+    value = rollout["value"] if critic is None else learner.critic_values(critic, rollout, max_steps)
+    if args.gae_lambda < 1.0:
+        _, returns = learner.gae_advantages(rewards, value, returns, rollout["active"], rollout["ends"], args.gamma,
+                                            args.gae_lambda)
+    ac_loss = intnet.actor_critic_loss(rollout["log_prob"], value, returns, mask, args.value_coeff,
                                      normalize_advantage=args.advantage_norm)
     losses = {"ac_loss": ac_loss, "entropy": (rollout["entropy"] * mask).sum() / mask.sum().clamp(min=1),
-              "explained_variance": explained_variance(rollout["value"], returns, mask)}
+              "explained_variance": explained_variance(value, returns, mask)}
     loss = ac_loss - args.entropy_coeff * losses["entropy"]
     if rollout.get("predicted") is not None:  # f_obs against the real next observation, where one exists
         losses["obs_loss"] = intnet.obs_prediction_loss(rollout["predicted"], rollout["obs_next"], rollout["next_alive"])
         loss = loss + args.obs_loss_coeff * losses["obs_loss"]
     losses["loss"] = loss
     return losses
+
+
+def gradient_step(loss, params: list, optimizer, args: Args, update: int):
+    """Backward, measure (and with --max-grad-norm clip) the gradient norm, one optimiser step.
+    Raises NonFiniteLoss before touching the weights when the loss or the gradient is not finite."""
+    if not torch.isfinite(loss):
+        raise NonFiniteLoss(f"loss is {loss.item()} at update {update}")
+    optimizer.zero_grad()
+    loss.backward()
+    max_norm = args.max_grad_norm if args.max_grad_norm > 0 else float("inf")  # inf: measure, do not clip
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+    if not torch.isfinite(grad_norm):
+        raise NonFiniteLoss(f"gradient norm is {grad_norm.item()} at update {update}")
+    optimizer.step()
+    return grad_norm
+
+
+def a2c_update(model, critic, optimizer, rollout: dict, reward_type: str, args: Args, update: int, max_steps: int):
+    """--algo a2c: one gradient step on the whole rollout (Eq. 7 + Eq. 6). -> (losses, grad_norm)"""
+    losses = compute_losses(rollout, reward_type, args, critic, max_steps)
+    loss = losses["loss"]
+    if args.debug_nan_at_update == update:
+        loss = loss * float("nan")
+    grad_norm = gradient_step(loss, trained_parameters(model, critic), optimizer, args, update)
+    return losses, grad_norm
+
+
+def ppo_update(model, critic, optimizer, rollout: dict, reward_type: str, args: Args, update: int, max_steps: int):
+    """--algo ppo: --ppo-epochs passes over a rollout collected without gradients, each split into
+    --ppo-minibatches slices of streams; every slice is replayed with its recorded draws
+    (learner.replay_rollout) and takes one step on PPO's clipped surrogate with GAE advantages, the
+    value loss against the lambda-returns, the entropy bonus and Eq. (6). -> (losses of the last
+    slice, with the mean clip fraction and the explained variance of the collection's values; grad_norm)"""
+    import intnet
+    import learner
+
+    active = rollout["active"]
+    mask = active.float()
+    returns, rewards = episode_returns(rollout, reward_type, args.env_version, args.gamma, with_rewards=True)
+    with torch.no_grad():
+        old_value = rollout["value"] if critic is None else learner.critic_values(critic, rollout, max_steps)
+    advantages, targets = learner.gae_advantages(rewards, old_value, returns, active, rollout["ends"], args.gamma,
+                                                 args.gae_lambda)
+    if args.advantage_norm:
+        advantages = learner.standardize(advantages, mask)
+    params, clipped = trained_parameters(model, critic), []
+    for epoch in range(args.ppo_epochs):
+        for rows in torch.randperm(active.shape[0]).chunk(args.ppo_minibatches):
+            replay = learner.replay_rollout(model, rollout, rows)
+            m = mask[rows]
+            policy_loss, clip_fraction = learner.ppo_policy_loss(replay["log_prob"], rollout["log_prob"][rows],
+                                                                 advantages[rows], m, args.ppo_clip)
+            part = {k: rollout[k][rows] for k in ("obs", "active", "ends")}
+            value = replay["value"] if critic is None else learner.critic_values(critic, part, max_steps)
+            count = m.sum().clamp(min=1)
+            value_loss = ((value - targets[rows]).pow(2) * m).sum() / count
+            entropy = (replay["entropy"] * m).sum() / count
+            loss = policy_loss + args.value_coeff * value_loss - args.entropy_coeff * entropy
+            losses = {"ac_loss": policy_loss + args.value_coeff * value_loss, "entropy": entropy}
+            if replay["predicted"] is not None:
+                losses["obs_loss"] = intnet.obs_prediction_loss(replay["predicted"], rollout["obs_next"][rows],
+                                                                rollout["next_alive"][rows])
+                loss = loss + args.obs_loss_coeff * losses["obs_loss"]
+            if args.debug_nan_at_update == update:
+                loss = loss * float("nan")
+            grad_norm = gradient_step(loss, params, optimizer, args, update)
+            clipped.append(float(clip_fraction))
+    losses.update(loss=loss, clip_fraction=float(np.mean(clipped)),
+                  explained_variance=explained_variance(old_value, targets, mask))
+    return losses, grad_norm
+
+
+def trained_parameters(model, critic) -> list:
+    """What the optimiser trains: the model's parameters, then the centralised critic's (if any)."""
+    return list(model.parameters()) + ([] if critic is None else list(critic.parameters()))
 
 
 def scheduled_lr(args: Args, episodes_done: int, anchor: Optional[list] = None) -> float:
@@ -697,10 +824,11 @@ def scheduled_lr(args: Args, episodes_done: int, anchor: Optional[list] = None) 
     return args.lr
 
 
-def make_optimizer(model, args: Args):
+def make_optimizer(model, args: Args, critic=None):
+    params = trained_parameters(model, critic)
     if args.optimizer == "rmsprop":
-        return torch.optim.RMSprop(model.parameters(), lr=args.lr, alpha=0.97, eps=1e-6)
-    return torch.optim.Adam(model.parameters(), lr=args.lr)
+        return torch.optim.RMSprop(params, lr=args.lr, alpha=0.97, eps=1e-6)
+    return torch.optim.Adam(params, lr=args.lr)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -720,6 +848,12 @@ def default_run_name(args: Args, default_n_cavs: int) -> str:
         variant += "-tablev"
     if args.lr_schedule != "constant":
         variant += f"-lr{args.lr_schedule}"
+    if args.algo != "a2c":
+        variant += f"-{args.algo}"
+    if args.gae_lambda != 1.0:
+        variant += f"-gae{args.gae_lambda:g}"
+    if args.critic != "shared":
+        variant += f"-{args.critic}"
     channel = trained_channel(dataclasses.asdict(args))
     if channel != "none":  # e.g. merge__intnet-p0.2__0
         variant += f"-{channel}"
@@ -752,7 +886,7 @@ def load_checkpoint(path: str) -> dict:
 
 CSV_FIELDS = ["update", "episodes", "env_steps", "wall_s", "arrival_rate", "collision_rate", "team_return",
               "episode_len", "loss", "ac_loss", "obs_loss", "entropy", "explained_variance", *ACTION_SHARE_FIELDS, "grad_norm", "lr", "graph_density",
-              "graph_density_step_mean", "links_outside_range", "collect_s", "learn_s",
+              "graph_density_step_mean", "links_outside_range", "clip_fraction", "collect_s", "learn_s",
               "episodes_per_s", "env_steps_per_s"]
 
 
@@ -925,7 +1059,20 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
     cfg = model_config(args)
     model = build_model(args.method, obs_dim, n_actions, cfg)
     reward_type = model.reward_type if args.reward == "method" else args.reward
-    optimizer = make_optimizer(model, args)
+    max_steps = env_module.SCENARIOS[args.scenario]["max_steps"]
+    critic = None
+    if args.critic == "central":  # MAPPO's centralised value, training time only (learner.py)
+        import learner
+
+        critic = learner.CentralCritic(obs_dim, cfg.enc_hid_size)
+    update_rule = ppo_update if args.algo == "ppo" else a2c_update
+    optimizer = make_optimizer(model, args, critic)
+    if args.backend == "engine":
+        import engine
+
+        if not engine.compiled_cache_exists():
+            print("train.py: compiling the engine (numba), once per machine, about 35 s; later runs start in seconds",
+                  file=sys.stderr, flush=True)
     envs = make_envs(args)  # the B streams; every update starts each one at a fresh episode
     progress = dict(episodes=0, updates=0, env_steps=0, wall_s=0.0, episodes_started=0, stream_episodes=None,
                     lr_anchor=None)
@@ -939,6 +1086,8 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
         model.forward = torch.compile(model.forward)
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
+        if critic is not None:
+            critic.load_state_dict(ckpt["critic"])
         optimizer.load_state_dict(ckpt["optimizer"])
         progress = {**progress, **ckpt["progress"]}
         set_rng_states(ckpt["rng"])
@@ -962,6 +1111,7 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
 
     def checkpoint_payload() -> dict:
         return {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "config": dataclasses.asdict(args),
+                **({} if critic is None else {"critic": critic.state_dict()}),
                 "model_config": dataclasses.asdict(cfg), "method": args.method, "obs_dim": obs_dim,
                 "n_actions": n_actions, "n_agents": n_agents, "episodes": progress["episodes"],
                 "progress": {k: (list(v) if isinstance(v, list) else v) for k, v in progress.items()}, "rng": rng_states()}
@@ -1001,27 +1151,18 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
             model.train()
             update_seed = np.random.SeedSequence([args.seed, UPDATE_WORD, progress["updates"]]).generate_state(1)[0]
             torch.manual_seed(int(update_seed))  # this update's sampling (actions, Gumbel noise, channel)
-            rollout = collect_rollout(envs, model, args.batch_size)
+            # (PPO replays the rollout with gradients later; A2C differentiates the collection itself)
+            with torch.no_grad() if args.algo == "ppo" else contextlib.nullcontext():
+                rollout = collect_rollout(envs, model, args.batch_size)
             episodes = rollout["episodes"]
             t1 = time.time()
 
-            # 2. Learn: one A2C step on the whole rollout (Eq. 7 + Eq. 6).
-            losses = compute_losses(rollout, reward_type, args)
-            loss = losses["loss"]
-            if args.debug_nan_at_update == progress["updates"] + 1:
-                loss = loss * float("nan")
-            if not torch.isfinite(loss):
-                raise NonFiniteLoss(f"loss is {loss.item()} at update {progress['updates'] + 1}")
-            optimizer.zero_grad()
-            loss.backward()
-            max_norm = args.max_grad_norm if args.max_grad_norm > 0 else float("inf")  # inf: measure, do not clip
-            grad_norm = torch.nn.utils.clip_grad_norm_(model.parameters(), max_norm)
-            if not torch.isfinite(grad_norm):
-                raise NonFiniteLoss(f"gradient norm is {grad_norm.item()} at update {progress['updates'] + 1}")
+            # 2. Learn: one A2C step on the whole rollout (Eq. 7 + Eq. 6), or PPO's epochs over it.
             lr = scheduled_lr(args, progress["episodes"], progress["lr_anchor"])
             for group in optimizer.param_groups:
                 group["lr"] = lr
-            optimizer.step()
+            losses, grad_norm = update_rule(model, critic, optimizer, rollout, reward_type, args,
+                                            progress["updates"] + 1, max_steps)
             progress["updates"] += 1
             progress["episodes"] += len(episodes)
             progress["env_steps"] += rollout["env_steps"]
@@ -1034,7 +1175,7 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
             stats = update_stats(rollout)
             row = {"update": progress["updates"], "episodes": progress["episodes"], "env_steps": progress["env_steps"],
                    "wall_s": round(progress["wall_s"], 3), **stats,
-                   "obs_loss": float("nan"), **{k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in losses.items()},
+                   "obs_loss": float("nan"), "clip_fraction": float("nan"), **{k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in losses.items()},
                    "grad_norm": float(grad_norm), "lr": optimizer.param_groups[0]["lr"], "collect_s": round(t1 - t0, 4), "learn_s": round(t2 - t1, 4),
                    "episodes_per_s": len(episodes) / (t2 - t0), "env_steps_per_s": rollout["env_steps"] / (t2 - t0)}
             with open(csv_path, "a", newline="") as fh:
@@ -1043,7 +1184,7 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
                 for k in CSV_FIELDS[4:]:
                     if not (isinstance(row[k], float) and math.isnan(row[k])):
                         tb.add_scalar(f"train/{k}", row[k], progress["episodes"])
-            del rollout, losses, loss  # the rollout's autograd graph
+            del rollout, losses  # the rollout's autograd graph
             in_update = False  # only now is the update complete, logs included: a checkpoint may record it
             stop.check()
             recent.extend(episodes)

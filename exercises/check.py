@@ -147,18 +147,33 @@ def _check_comm_mask(answer, reference) -> int:
     for n in (4, 8, 10):
         for _ in range(3):
             cases.append((f"random {n} CAVs within 150 m", rng.uniform(0, 150, (n, 2)), rng.random(n) < 0.8, 60.0))
-    hints = {
-        0: "the boundary counts: in range means distance <= comm_range (not <)",
-        2: "both ends must be active: mask & active[:, None] & active[None, :]",
-        4: "a CAV never talks to itself: the diagonal is False",
-    }
-    for k, (case, positions, active, comm_range) in enumerate(cases):
+    for case, positions, active, comm_range in cases:
         positions, active = np.asarray(positions, float), np.asarray(active, bool)
         got = _call(case, answer.comm_range_mask, positions, active, comm_range)
         want = reference.comm_range_mask(positions, active, comm_range)
-        hint = hints.get(k, "distance = norm(p_i - p_j) in metres; True when <= comm_range, both active, i != j")
-        expect_close(case, "comm_range_mask(...)", got, want, hint)
+        expect_close(case, "comm_range_mask(...)", got, want, _comm_mask_hint(got, want, positions, active, comm_range))
     return len(cases)
+
+
+def _comm_mask_hint(got, want, positions, active, comm_range) -> str:
+    """The hint for the property that the first wrong entry (i, j) tests: the diagonal, an inactive end,
+    the boundary distance, or the distance itself (each case can fail on any of them)."""
+    g, w = _np(got), _np(want)
+    if g.shape != w.shape:
+        return "one row and one column per CAV: an (N, N) bool array"
+    wrong = np.argwhere(g != w)
+    if not len(wrong):
+        return ""
+    i, j = (int(k) for k in wrong[0])
+    distance = float(np.linalg.norm(positions[i] - positions[j]))
+    if i == j:
+        return "a CAV never talks to itself: the diagonal is False"
+    if not (active[i] and active[j]):
+        return "both ends must be active: mask & active[:, None] & active[None, :]"
+    if abs(distance - comm_range) < 1e-9:
+        return "the boundary counts: in range means distance <= comm_range (not <)"
+    return (f"CAVs {i} and {j} are {distance:.2f} m apart (range {comm_range:g} m): distance = norm(p_i - p_j) in "
+            f"metres, True when <= comm_range, both active, i != j")
 
 
 # ----------------------------------------------------------------------------------------------

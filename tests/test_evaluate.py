@@ -49,15 +49,16 @@ def test_tables_and_figures_from_the_checkpoints(evaluated):
         assert (results / f"{name}.png").stat().st_size > 1000
     table1 = (results / "table1_arrival.md").read_text()
     intnet_row = next(line for line in table1.splitlines() if line.startswith("| IntNet"))
-    assert intnet_row.split("|")[3].strip().endswith("(n=1)")  # the intersection cell has one seed
+    assert "(n=1)" in intnet_row.split("|")[3]  # the intersection cell has one seed (then a † if below the floor)
     assert "missing runs:" in table1 and "magic/intersection" in table1 and "intnet/highway" in table1
     assert "actions sampled" in table1 and "env seeds 1000000000+i" in table1
     # floor and ceiling rows on the same test seeds, in Table I and in their own table
     for label in ("*rule (privileged)*", "*random*", "*always SLOWER*", "*always FASTER*"):
         assert f"| {label} |" in table1
-    assert "best constant action per scenario: Highway: constant:" in table1
+    assert "best constant action per scenario: Intersection: constant:" in table1
     reference = (results / "reference_policies.md").read_text()
-    assert reference.count("| Intersection |") == 7 * len(evaluate.TABLE2_CAVS)  # 5 constants, random, rule
+    # only the references of the runs' cells (intersection, 4 CAVs): 5 constants, random, rule
+    assert reference.count("| Intersection |") == 7 and "| Highway |" not in reference
     table2 = (results / "table2_scalability.md").read_text()
     row4 = next(line for line in table2.splitlines() if line.startswith("| 4 |"))
     assert row4.count("(n=1)") == 2  # IntNet and IC3Net at the default 4 CAVs
@@ -67,6 +68,14 @@ def test_tables_and_figures_from_the_checkpoints(evaluated):
     assert {r["method"] for r in rows} == {"intnet", "ic3net"}
     assert all(r["eval_seeds"] == "1000000000..1000000001" and r["episodes"] == "2" for r in rows)
     assert all(r["links_outside_range"] == "0" for r in rows)  # no message beyond 60 m in any test episode
+
+
+def test_each_run_gets_a_one_line_verdict_against_the_floors(evaluated):
+    _, stdout = evaluated
+    lines = [line for line in stdout.splitlines() if line.startswith("intersection__")]
+    assert len(lines) == 2
+    for line in lines:  # its arrival and collision beside the best constant action's and the rule's, and a verdict
+        assert "(best constant)" in line and "| rule " in line and "->" in line
 
 
 def test_render_gif_has_one_frame_per_step(evaluated):
@@ -374,9 +383,16 @@ def test_late_training_arrival_weights_the_last_updates_by_their_episodes():
     # window 5000: the updates that end after episode 6010 - 5000, whole (3000 + 2000 + 10 episodes)
     assert evaluate.late_training_arrival(progress) == pytest.approx((10 * 3000 + 50 * 2000 + 100 * 10) / 5010)
     assert evaluate.late_training_arrival(progress, window=5) == 100.0  # whole updates: the last one alone
-    # a log that ran past the evaluated checkpoint (4000 episodes): the rows after it stay out
-    assert evaluate.late_training_arrival(progress, up_to=4000) == pytest.approx((0 * 1000 + 10 * 3000) / 4000)
+    # a log that ran past the evaluated checkpoint (6000 episodes): the rows after it stay out
+    assert evaluate.late_training_arrival(progress, up_to=6000) == pytest.approx((10 * 3000 + 50 * 2000) / 5000)
+    # a run (or checkpoint) shorter than the window has no "last 5k episodes": '-', not its whole mean
+    assert evaluate.late_training_arrival(progress, up_to=4000) is None
+    assert evaluate.late_training_arrival({"episodes": np.array([264.0, 528.0]), "arrival_rate": np.array([50.0, 68.0])}) is None
     assert evaluate.late_training_arrival(None) is None
+
+
+def test_budgets_print_exactly_below_10k():
+    assert [evaluate.budget_text(n) for n in (528, 2179, 9999, 10_000, 100_015)] == ["528", "2,179", "9,999", "10k", "100k"]
 
 
 def test_arrival_onset_is_the_first_block_of_training_episodes_that_arrives():
@@ -384,8 +400,10 @@ def test_arrival_onset_is_the_first_block_of_training_episodes_that_arrives():
     progress = {"episodes": np.array([4000.0, 5000.0, 7500.0, 10000.0, 12500.0]),
                 "arrival_rate": np.array([0.0, 60.0, 4.0, 4.0, 60.0])}
     assert evaluate.arrival_onset(progress) == 5000  # (0 x 4000 + 60 x 1000) / 5000 = 12% in (0, 5000]
-    # not 5000 at 20% (unweighted, that block would be 30%): 60% in (10000, 12500], the last, partial block
-    assert evaluate.arrival_onset(progress, threshold=20.0) == 15000
+    # not 5000 at 20% (unweighted, that block would be 30%): 60% in (10000, 12500], the last, partial block,
+    # which ends where the run ends
+    assert evaluate.arrival_onset(progress, threshold=20.0) == 12500
+    assert evaluate.arrival_onset({"episodes": np.array([264.0, 528.0]), "arrival_rate": np.array([50.0, 68.0])}) == 528
     assert evaluate.arrival_onset(progress, threshold=20.0, up_to=10000) is None  # the rows past the checkpoint stay out
     assert evaluate.arrival_onset(progress, threshold=61.0) is None and evaluate.arrival_onset(None) is None
 
@@ -430,9 +448,9 @@ def test_paper_comparison_puts_each_cell_beside_the_paper(tmp_path):
     evaluate.make_tables(claims_results(), evaluate.Args(results=str(tmp_path)))
     text = (tmp_path / "paper_comparison.md").read_text()
     row = next(line for line in text.splitlines() if line.startswith("| Highway | IntNet (Ours) |"))
-    assert row.startswith("| Highway | IntNet (Ours) | 95.0 ± 0.0 [") and row.endswith("(n=3) | 1k | 97.1 ± 2.6 | -2.1 |")
-    assert "| 10 | IC3Net | 16.0 ± 0.0 (n=3) | 1k | 15.4 ± 7.4 | +0.6 |" in text  # no per-episode collisions: no CI
-    assert "| 2 | IntNet (Ours) | 0.0 ± 0.0 (n=3) | 1k | 0.0 ± 0.12 | +0.0 |" in text   # the paper's digits
+    assert row.startswith("| Highway | IntNet (Ours) | 95.0 ± 0.0 [") and row.endswith("(n=3) | 1,000 | 97.1 ± 2.6 | -2.1 |")
+    assert "| 10 | IC3Net | 16.0 ± 0.0 (n=3) | 1,000 | 15.4 ± 7.4 | +0.6 |" in text  # no per-episode collisions: no CI
+    assert "| 2 | IntNet (Ours) | 0.0 ± 0.0 (n=3) | 1,000 | 0.0 ± 0.12 | +0.0 |" in text   # the paper's digits
     assert "Intersection: IntNet 90.0 vs MAGIC 75.0;" in text
     with open(tmp_path / "paper_comparison.csv") as fh:
         row = next(r for r in csv.DictReader(fh) if r["cell"] == "ic3net/n=8")

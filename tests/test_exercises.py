@@ -166,3 +166,27 @@ def test_experiment_summary_flags_a_run_outside_the_ranges(tmp_path, capsys):
     assert not result.passed
     assert "last_entropy" in result.text and "links_outside_range" in result.text
     assert check.main(["9"]) == 0 and "--no-scheduler" in capsys.readouterr().out
+
+
+def _self_link(positions, active, comm_range=60.0):
+    """The diagonal left True (a CAV in range of itself)."""
+    distance = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
+    return (distance <= comm_range) & active[:, None] & active[None, :]
+
+
+def _ignores_inactive(positions, active, comm_range=60.0):
+    distance = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
+    mask = distance <= comm_range
+    np.fill_diagonal(mask, False)
+    return mask
+
+
+@pytest.mark.parametrize("wrong, words", [(_self_link, "diagonal"), (_strict_range, "boundary"),
+                                          (_ignores_inactive, "active")])
+def test_comm_mask_hint_names_the_property_the_failing_entry_tests(wrong, words):
+    """Each mistake gets the hint for its own property, whichever case it first fails on (a self-link
+    fails on the boundary case first, and must not be told about the boundary)."""
+    result = check.check(1, SimpleNamespace(comm_range_mask=wrong))
+    assert not result.passed
+    hint = [line for line in result.text.splitlines() if "hint" in line]
+    assert hint and words in hint[0], result.text

@@ -1,0 +1,129 @@
+"""learner.py: GAE(lambda), PPO's clipped update, the rollout replay and the centralised critic.
+
+Properties from their definitions: GAE with lambda = 1 is Eq. (7)'s Monte-Carlo advantage and with
+lambda = 0 the one-step TD error; a replay with the recorded draws gives back the collection's
+log-probabilities (the ratio pi / pi_old starts at exactly 1); the clip stops the gradient of an
+action whose ratio has left [1 - eps, 1 + eps] in the advantage's direction; the centralised critic
+is permutation-equivariant and blind to agents that no longer act.
+"""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import learner
+import train
+from test_train import TINY, make_rollout, params, read_rows, run_train, same_params
+
+
+def rollout_returns(rollout, gamma):
+    returns, rewards = train.episode_returns(rollout, "team", "v2", gamma, with_rewards=True)
+    return returns, rewards
+
+
+def test_gae_with_lambda_one_is_the_monte_carlo_advantage():
+    """lambda = 1: A_t = R_t - V_t on every acting agent-step (Eq. 7), 0 elsewhere, and the target is R."""
+    args, model, envs, rollout = make_rollout("nocomm", streams=4, quota=12, scenario="intersection")
+    returns, rewards = rollout_returns(rollout, args.gamma)
+    value = rollout["value"].detach()
+    adv, target = learner.gae_advantages(rewards, value, returns, rollout["active"], rollout["ends"], args.gamma, 1.0)
+    act = rollout["active"]
+    assert torch.allclose(adv[act], (returns - value)[act], atol=1e-5)
+    assert torch.allclose(target[act], returns[act], atol=1e-5)
+    assert (adv[~act] == 0).all()
+
+
+def test_gae_with_lambda_zero_is_the_td_error():
+    """lambda = 0: A_t = r_t + gamma V_{t+1} - V_t where the agent acts at t and t+1 of one episode; where
+    it has arrived at t+1, the bootstrap is the Monte-Carlo tail its own actions can no longer change."""
+    args, model, envs, rollout = make_rollout("nocomm", streams=4, quota=12, scenario="intersection")
+    returns, rewards = rollout_returns(rollout, args.gamma)
+    value = torch.randn_like(returns)  # any critic: the identity holds for every V
+    adv, _ = learner.gae_advantages(rewards, value, returns, rollout["active"], rollout["ends"], args.gamma, 0.0)
+    act, ends = rollout["active"], rollout["ends"]
+    checked = {"both": 0, "arrived": 0}
+    for b, t, i in zip(*np.nonzero(act[:, :-1].numpy())):
+        if ends[b, t]:
+            assert torch.isclose(adv[b, t, i], rewards[b, t, i] - value[b, t, i], atol=1e-5)
+        elif act[b, t + 1, i]:
+            checked["both"] += 1
+            assert torch.isclose(adv[b, t, i], rewards[b, t, i] + args.gamma * value[b, t + 1, i] - value[b, t, i], atol=1e-5)
+        else:
+            checked["arrived"] += 1
+            assert torch.isclose(adv[b, t, i], returns[b, t, i] - value[b, t, i], atol=1e-5)
+    assert checked["both"] > 0
+
+
+@pytest.mark.parametrize("method", ["nocomm", "intnet", "ic3net"])
+def test_replay_with_the_recorded_draws_gives_the_collections_log_probs(method):
+    """Replaying streams [2, 0] (a subset, out of order) reproduces their log-probs, values and f_obs
+    predictions: the same actions, Gumbel graphs and gates, the state restarted at every episode's end."""
+    args, model, envs, rollout = make_rollout(method, streams=3, quota=12, scenario="intersection")
+    rows = torch.tensor([2, 0])
+    with torch.no_grad():
+        replay = learner.replay_rollout(model, rollout, rows)
+    act = rollout["active"][rows]
+    for key in ("log_prob", "value"):
+        assert torch.allclose(replay[key][act], rollout[key][rows].detach()[act], atol=1e-5), key
+    if method == "intnet":
+        alive = rollout["next_alive"][rows]
+        assert torch.allclose(replay["predicted"][alive], rollout["predicted"][rows].detach()[alive], atol=1e-5)
+    assert rollout["ends"][rows][:, :-1].any()  # the restart was exercised
+
+
+def test_ppo_surrogate_starts_at_the_mean_advantage_and_clips_in_the_advantages_direction():
+    A = torch.tensor([[[1.0, -1.0, 2.0]]])
+    mask = torch.ones_like(A)
+    old = torch.log(torch.tensor([[[0.5, 0.5, 0.5]]]))
+    loss, clipped = learner.ppo_policy_loss(old.clone(), old, A, mask, 0.2)
+    assert torch.isclose(loss, -A.mean()) and clipped == 0
+    # ratio 1.5 for every action: A > 0 is clipped (no gradient), A < 0 is not (min picks the unclipped term)
+    new = (old + np.log(1.5)).requires_grad_(True)
+    loss, clipped = learner.ppo_policy_loss(new, old, A, mask, 0.2)
+    loss.backward()
+    assert new.grad[0, 0, 0] == 0 and new.grad[0, 0, 2] == 0 and new.grad[0, 0, 1] != 0
+    assert abs(loss.item() + (1.2 * 1.0 + 1.5 * -1.0 + 1.2 * 2.0) / 3) < 1e-6 and clipped.item() == 1.0
+
+
+def test_central_critic_is_permutation_equivariant_and_ignores_agents_that_do_not_act():
+    torch.manual_seed(0)
+    critic = learner.CentralCritic(obs_dim=7, hid_size=16)
+    obs, active, time_left = torch.randn(2, 4, 7), torch.tensor([[1, 1, 1, 0], [1, 1, 1, 1]], dtype=torch.bool), torch.rand(2)
+    value = critic(obs, active, time_left)
+    perm = torch.tensor([2, 0, 3, 1])
+    assert torch.allclose(critic(obs[:, perm], active[:, perm], time_left), value[:, perm], atol=1e-6)
+    changed = obs.clone()
+    changed[0, 3] += 10.0  # agent 3 of episode 0 does not act: the others' values do not see it
+    assert torch.allclose(critic(changed, active, time_left)[0, :3], value[0, :3], atol=1e-6)
+    changed[0, 1] += 1.0  # an acting agent: every other agent's value sees it
+    assert not torch.allclose(critic(changed, active, time_left)[0, 0], value[0, 0])
+
+
+def test_episode_step_counts_within_each_episode():
+    ends = torch.tensor([[False, False, True, False, True, False]])
+    assert learner.episode_step(ends).tolist() == [[0, 1, 2, 0, 1, 0]]
+
+
+@pytest.mark.parametrize("flags", [["--algo", "ppo", "--ppo-minibatches", "2", "--gae-lambda", "0.9", "--critic", "central"],
+                                   ["--gae-lambda", "0.9", "--critic", "central"]])
+def test_ppo_and_central_critic_runs_resume_exactly(tmp_path, flags):
+    """A run with the new learner flags is named by them, records them, trains its critic and resumes
+    bit-for-bit (critic weights and optimiser state in the checkpoint)."""
+    tiny = [*TINY, "--method", "nocomm", *flags]
+    name = "intersection__nocomm" + ("-ppo" if "ppo" in flags else "") + "-gae0.9-central__0"
+    part = run_train(*tiny, "--episodes", "4", "--checkpoint-every", "2", "--out", str(tmp_path / "part"))
+    assert part.returncode == 0, part.stderr
+    resumed = run_train("--resume", str(tmp_path / "part" / name), "--episodes", "8")
+    assert resumed.returncode == 0, resumed.stderr
+    whole = run_train(*tiny, "--episodes", "8", "--out", str(tmp_path / "whole"))
+    assert whole.returncode == 0, whole.stderr
+    a, b = tmp_path / "part" / name, tmp_path / "whole" / name
+    assert read_rows(a) == read_rows(b) and len(read_rows(a)) >= 2
+    assert same_params(params(a), params(b))
+    critic_a, critic_b = (train.load_checkpoint(str(run))["critic"] for run in (a, b))
+    assert same_params(critic_a, critic_b) and not same_params(critic_a, learner.CentralCritic(
+        json.loads((a / "config.json").read_text())["obs_dim"]).state_dict())
+    config = json.loads((a / "config.json").read_text())["args"]
+    assert config["critic"] == "central" and config["gae_lambda"] == 0.9
