@@ -44,6 +44,7 @@ from intnet import (  # the shared pieces: one encoder, one GAT, one scheduler, 
     StepOutput,
     comm_range_graph,
     gat_attention,  # noqa: F401  (re-exported: MAGIC's GATLayers run this very function)
+    link_usage,
     masked_mean_messages,
     replayed,
     sample_categorical,
@@ -237,8 +238,9 @@ class MAGIC(nn.Module):
         h, c = self.encoder(obs, state["h"], state["c"])
         if self.scheduler is not None:
             (graph,), new_draws = self.scheduler(h, allowed, draws, greedy)
+            usage = link_usage([graph], allowed)               # for the price on links (--comm-cost)
         else:  # MAGIC's first_graph_complete, restricted to what is in range
-            graph, new_draws = allowed, {}
+            graph, new_draws, usage = allowed, {}, None
         relay = self.channel.begin(state, active, draws)       # V2V channel (None when off)
         delivered = channel.deliver(relay, graph)
         comm = F.elu(self.round1(h, delivered, channel.senders(relay, {"message": h}))[0])
@@ -249,6 +251,6 @@ class MAGIC(nn.Module):
         new_draws["action"] = action
         new_state, new_draws = channel.finish(relay, {"h": h, "c": c}, new_draws)
         out = StepOutput(action=action, log_prob=log_prob, entropy=entropy, probs=probs, value=value,
-                         adjacency=[graph.detach(), graph.detach()], draws=new_draws,
+                         adjacency=[graph.detach(), graph.detach()], draws=new_draws, link_usage=usage,
                          delivered=None if relay is None else [delivered.detach(), delivered.detach()])
         return out, new_state

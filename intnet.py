@@ -7,7 +7,7 @@ same network. Equation -> code:
     §III-B1 f_enc ......... ObservationEncoder (Linear + LSTMCell, as MAGIC); message m_i^t = h_i^t
     Eq. (1) fingerprint ... IntNet.initial_state (fp^{-1}) / StepOutput.probs (fp^t) / IntNet._round1 (broadcast)
     Eqs. (2)-(4) .......... IntNet.predict_intentions (recursion of f_obs = ObservationPredictor, intention set)
-    §III-B3 scheduler ..... CommScheduler (+ straight_through_link, comm_range_graph)
+    §III-B3 scheduler ..... CommScheduler (+ straight_through_link, comm_range_graph; link_usage, communication_price)
     Eq. (5) GAT ........... gat_attention (one head, pure function); GATLayer (multi-head, built on it)
     Fig. 2 heads .......... PolicyValueHeads
     Eq. (6) ............... ObservationPredictor (teacher-forced in IntNet.forward) + obs_prediction_loss
@@ -60,6 +60,13 @@ Choices where the paper is ambiguous (each is also commented at the line that im
      R_i^t is IntNet's return of the cooperative team reward (reward_type "team"; §III-D "cooperative game").
  17. Random draws (action, Gumbel noise) come from torch's global RNG and are returned, so a recorded rollout
      can be recomputed with gradients giving identical actions, graphs and log-probs.
+ 18. A price on bandwidth (not in the paper, off by default: train.py --comm-cost LAMBDA, communication_price):
+     LAMBDA x (links used / links possible) per step, averaged over the rollout, added to the loss and passed to
+     the schedulers' logits by the same straight-through estimator the policy loss uses. Why this form: it is the
+     graph density Table III reports, so LAMBDA is the price of the whole graph in units of the loss, and 0 is
+     the paper. The paper's loss has no such term (its Table III density of 0.41 comes from L_AC alone); MAGIC's
+     code has none either (its graph sparsity is whatever the policy gradient makes of it). Without a price the
+     straight-through gradient only says whether a link helps the policy, so the density drifts to 0 or 1.
 """
 
 from __future__ import annotations
@@ -77,8 +84,8 @@ import channel
 __all__ = [
     "IntNetConfig", "StepOutput", "ObservationEncoder", "gat_attention", "GATLayer", "CommScheduler",
     "ObservationPredictor", "PolicyValueHeads", "IntNet", "comm_range_graph", "masked_mean_messages",
-    "replayed", "sample_categorical", "straight_through_link", "discounted_returns", "actor_critic_loss",
-    "obs_prediction_loss",
+    "replayed", "sample_categorical", "straight_through_link", "link_usage", "discounted_returns", "actor_critic_loss",
+    "communication_price", "obs_prediction_loss",
 ]
 
 
@@ -164,6 +171,10 @@ class StepOutput:
     """(B, N, H, A): the intention set I_i^{t+H} of Eq. (2), fp^{t+H} first (IntNet only)"""
     delivered: Optional[list] = None
     """with a V2V channel (channel.py): per round, the links whose packet arrived (detached); None without"""
+    link_usage: Optional[Tensor] = None
+    """(B, 2): links the learned graphs use and links they could use this step (in range, both active), summed
+    over the graphs; the first carries the schedulers' straight-through gradient (train.py --comm-cost).
+    None without a learned scheduler"""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -217,6 +228,15 @@ def sample_categorical(logits: Tensor, drawn: Optional[Tensor] = None, greedy: b
     log_prob = log_probs.gather(-1, choice.unsqueeze(-1)).squeeze(-1)
     entropy = -(probs * log_probs).sum(-1)
     return choice, log_prob, entropy, probs
+
+
+def link_usage(graphs: list, allowed: Tensor) -> Tensor:
+    """Links used and links possible of one step's learned graphs: (B, 2) = [sum_g sum_ij G_ij, n_graphs x
+    sum_ij allowed_ij]. The used count keeps the straight-through gradient of every G_ij (its value is the
+    hard count), so a price on it (train.py --comm-cost) reaches the schedulers' logits."""
+    used = sum(g.sum(dim=(-1, -2)) for g in graphs)
+    possible = allowed.sum(dim=(-1, -2)) * len(graphs)
+    return torch.stack([used, possible.to(used.dtype)], dim=-1)
 
 
 def straight_through_link(logits: Tensor, noise: Tensor, temperature: float = 1.0) -> Tensor:
@@ -567,9 +587,10 @@ class IntNet(nn.Module):
         # 2. one learned graph per communication step (§III-B3), or all links in range (Table III)
         if self.scheduler is not None:
             (graph1, graph2), new_draws = self.scheduler(h, allowed, draws, greedy)
+            usage = link_usage([graph1, graph2], allowed)     # for the price on links (--comm-cost)
         else:
             graph1 = graph2 = allowed
-            new_draws = {}
+            new_draws, usage = {}, None
 
         scheduled = [graph1.detach(), graph2.detach()]      # what is sent (graph density, bytes)
         # V2V channel (channel.py; None when off): drop links, age the content the links carry
@@ -596,7 +617,7 @@ class IntNet(nn.Module):
         new_state, new_draws = channel.finish(relay, {"h": h, "c": c, "fingerprint": probs}, new_draws)
         out = StepOutput(action=action, log_prob=log_prob, entropy=entropy, probs=probs, value=value,
                          adjacency=scheduled, draws=new_draws, predicted_next_obs=predicted_next_obs,
-                         intentions=intentions,
+                         intentions=intentions, link_usage=usage,
                          delivered=None if relay is None else [graph1.detach(), graph2.detach()])
         return out, new_state
 
@@ -649,6 +670,17 @@ def actor_critic_loss(log_prob: Tensor, value: Tensor, returns: Tensor, mask: Te
     value_loss = ((value - returns).pow(2) * mask).sum()
     env_steps = (mask.sum(-1) > 0).sum().clamp(min=1)
     return (policy_loss + value_coeff * value_loss) / env_steps
+
+
+def communication_price(link_usage: Tensor) -> Tensor:
+    """A price on bandwidth (not in the paper; train.py --comm-cost LAMBDA adds LAMBDA x this to the loss):
+    the mean over a rollout's steps that have a possible link of links used / links possible, through the
+    straight-through estimator. link_usage (..., 2) from StepOutput.link_usage -> scalar in [0, 1]."""
+    used, possible = link_usage[..., 0], link_usage[..., 1]
+    keep = possible > 0
+    if not keep.any():
+        return used.sum() * 0.0
+    return (used[keep] / possible[keep]).mean()
 
 
 def obs_prediction_loss(predicted: Tensor, target: Tensor, mask: Tensor) -> Tensor:

@@ -97,7 +97,7 @@ def replay_rollout(model, rollout: dict, rows: Tensor) -> dict:
     actions and graphs as the collection (up to float rounding when the batch is a subset of streams),
     with the current weights: so log_prob is log pi_theta of the action that was played. The
     recurrent state restarts where an episode ended, as in train.collect_rollout.
-    -> {"log_prob", "entropy", "value": (b, T, N), "predicted": (b, T, N, O) or None}
+    -> {"log_prob", "entropy", "value": (b, T, N), "predicted": (b, T, N, O) or None, "link_usage": (b, T, 2) or None}
     """
     from train import restart_rows  # the one restart rule of the rollout
 
@@ -106,17 +106,21 @@ def replay_rollout(model, rollout: dict, rows: Tensor) -> dict:
     b, T, N = active.shape
     initial = model.initial_state(b, N)
     state = initial
-    outputs = {"log_prob": [], "entropy": [], "value": [], "predicted": []}
+    running = rollout["running"][rows]
+    outputs = {"log_prob": [], "entropy": [], "value": [], "predicted": [], "link_usage": []}
     for t in range(T):
         out, state = model(obs[:, t], state, comm[:, t], active[:, t], draws={k: v[:, t] for k, v in draws.items()})
         for key in ("log_prob", "entropy", "value"):
             outputs[key].append(getattr(out, key))
         if out.predicted_next_obs is not None:
             outputs["predicted"].append(out.predicted_next_obs)
+        if out.link_usage is not None:
+            outputs["link_usage"].append(out.link_usage * running[:, t, None])
         if ends[:, t].any():
             state = restart_rows(state, initial, ends[:, t])
     replay = {k: torch.stack(v, dim=1) for k, v in outputs.items() if v}
     replay.setdefault("predicted", None)
+    replay.setdefault("link_usage", None)
     return replay
 
 

@@ -166,6 +166,10 @@ class Args:
     """--algo ppo: each pass splits the streams into this many slices, one gradient step each"""
     ppo_clip: float = 0.2
     """--algo ppo: epsilon of the clipped ratio pi / pi_old"""
+    comm_cost: float = 0.0
+    """price on bandwidth (not in the paper; intnet.communication_price): add LAMBDA x (links used / links
+    possible) per step of the learned graphs to the loss, through the schedulers' straight-through estimator;
+    0 = the paper; IntNet and MAGIC (the methods with a learned scheduler); run name suffix -cc<LAMBDA>"""
     obs_loss_coeff: float = 1.0
     """weight of the observation-prediction loss Eq. (6) when the model predicts (IntNet)"""
     max_grad_norm: float = 0.0
@@ -283,6 +287,11 @@ def parse_args(argv=None) -> tuple[Args, set]:
         problems.append(f"--gae-lambda must be in [0, 1] (1 = Monte-Carlo returns, Eq. 7), got {args.gae_lambda}")
     if not 0.0 < args.ppo_clip < 1.0:
         problems.append(f"--ppo-clip must be in (0, 1), got {args.ppo_clip}")
+    if args.comm_cost < 0:
+        problems.append(f"--comm-cost must be >= 0 (0 = the paper: no price on links), got {args.comm_cost}")
+    if args.comm_cost > 0 and (args.method not in ("intnet", "magic") or args.no_scheduler):
+        problems.append(f"--comm-cost prices the links of a learned scheduler: IntNet or MAGIC without --no-scheduler, "
+                        f"not --method {args.method}{' --no-scheduler' if args.no_scheduler else ''}")
     if args.algo == "ppo" and args.ppo_minibatches > args.streams:
         problems.append(f"--ppo-minibatches {args.ppo_minibatches} must not exceed --streams {args.streams} "
                         f"(each slice holds whole streams)")
@@ -573,6 +582,7 @@ def collect_rollout(envs, model, quota: int) -> dict:
       cav_rewards (B, T, N)  every CAV's reward, arrived ones included; team_reward (B, T)
       tail_steps, tail_reward (B, T)   skipped steps of an all-arrived end (env.py v2) and their reward
       comm_mask (B, T, N, N); adjacency (B, T, R, N, N) links used
+      link_usage (B, T, 2)   learned graphs' links used (with gradients) and possible, 0 in gaps; None without
       draws                  {key: (B, T, ...)} every random draw of the model (out.draws), to replay it
       episodes               env.py episode metrics of every episode that ended; env_steps (int)
     """
@@ -582,7 +592,7 @@ def collect_rollout(envs, model, quota: int) -> dict:
     obs = torch.from_numpy(envs.obs.copy())
     steps = np.zeros(B, dtype=np.int64)
     running = np.ones(B, dtype=bool)
-    record, outputs, episodes, drawn = {}, {"log_prob": [], "entropy": [], "value": [], "predicted": []}, [], []
+    record, outputs, episodes, drawn = {}, {"log_prob": [], "entropy": [], "value": [], "predicted": [], "link_usage": []}, [], []
 
     def keep(key, value):
         record.setdefault(key, []).append(value)
@@ -597,6 +607,8 @@ def collect_rollout(envs, model, quota: int) -> dict:
             outputs[key].append(getattr(out, key))
         if out.predicted_next_obs is not None:
             outputs["predicted"].append(out.predicted_next_obs)
+        if out.link_usage is not None:  # links of the learned graphs, with their straight-through gradient
+            outputs["link_usage"].append(out.link_usage * torch.from_numpy(running)[:, None])
         keep("obs", obs.numpy())
         keep("active", active)
         keep("running", running.copy())
@@ -623,6 +635,7 @@ def collect_rollout(envs, model, quota: int) -> dict:
     for key in ("log_prob", "entropy", "value"):
         rollout[key] = torch.stack(outputs[key], dim=1)
     rollout["predicted"] = torch.stack(outputs["predicted"], dim=1) if outputs["predicted"] else None
+    rollout["link_usage"] = torch.stack(outputs["link_usage"], dim=1) if outputs["link_usage"] else None
     rollout["draws"] = {k: torch.stack([torch.as_tensor(d[k]) for d in drawn], dim=1).detach() for k in drawn[0]}
     rollout["episodes"], rollout["env_steps"] = episodes, int(steps.sum())
     return rollout
@@ -733,8 +746,20 @@ def compute_losses(rollout: dict, reward_type: str, args: Args, critic=None, max
     if rollout.get("predicted") is not None:  # f_obs against the real next observation, where one exists
         losses["obs_loss"] = intnet.obs_prediction_loss(rollout["predicted"], rollout["obs_next"], rollout["next_alive"])
         loss = loss + args.obs_loss_coeff * losses["obs_loss"]
+    loss = loss + price_links(losses, rollout.get("link_usage"), args)
     losses["loss"] = loss
     return losses
+
+
+def price_links(losses: dict, link_usage, args: Args):
+    """--comm-cost: LAMBDA x intnet.communication_price (the rollout's graph density, straight-through), logged
+    as losses["comm_price"]; 0 without a price or a learned scheduler."""
+    import intnet
+
+    if not args.comm_cost or link_usage is None:
+        return 0.0
+    losses["comm_price"] = intnet.communication_price(link_usage)
+    return args.comm_cost * losses["comm_price"]
 
 
 def gradient_step(loss, params: list, optimizer, args: Args, update: int):
@@ -798,6 +823,7 @@ def ppo_update(model, critic, optimizer, rollout: dict, reward_type: str, args: 
                 losses["obs_loss"] = intnet.obs_prediction_loss(replay["predicted"], rollout["obs_next"][rows],
                                                                 rollout["next_alive"][rows])
                 loss = loss + args.obs_loss_coeff * losses["obs_loss"]
+            loss = loss + price_links(losses, replay["link_usage"], args)
             if args.debug_nan_at_update == update:
                 loss = loss * float("nan")
             grad_norm = gradient_step(loss, params, optimizer, args, update)
@@ -854,6 +880,8 @@ def default_run_name(args: Args, default_n_cavs: int) -> str:
         variant += f"-gae{args.gae_lambda:g}"
     if args.critic != "shared":
         variant += f"-{args.critic}"
+    if args.comm_cost:
+        variant += f"-cc{args.comm_cost:g}"
     channel = trained_channel(dataclasses.asdict(args))
     if channel != "none":  # e.g. merge__intnet-p0.2__0
         variant += f"-{channel}"
@@ -886,7 +914,7 @@ def load_checkpoint(path: str) -> dict:
 
 CSV_FIELDS = ["update", "episodes", "env_steps", "wall_s", "arrival_rate", "collision_rate", "team_return",
               "episode_len", "loss", "ac_loss", "obs_loss", "entropy", "explained_variance", *ACTION_SHARE_FIELDS, "grad_norm", "lr", "graph_density",
-              "graph_density_step_mean", "links_outside_range", "clip_fraction", "collect_s", "learn_s",
+              "graph_density_step_mean", "links_outside_range", "clip_fraction", "comm_price", "collect_s", "learn_s",
               "episodes_per_s", "env_steps_per_s"]
 
 
@@ -1175,7 +1203,7 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
             stats = update_stats(rollout)
             row = {"update": progress["updates"], "episodes": progress["episodes"], "env_steps": progress["env_steps"],
                    "wall_s": round(progress["wall_s"], 3), **stats,
-                   "obs_loss": float("nan"), "clip_fraction": float("nan"), **{k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in losses.items()},
+                   "obs_loss": float("nan"), "clip_fraction": float("nan"), "comm_price": float("nan"), **{k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in losses.items()},
                    "grad_norm": float(grad_norm), "lr": optimizer.param_groups[0]["lr"], "collect_s": round(t1 - t0, 4), "learn_s": round(t2 - t1, 4),
                    "episodes_per_s": len(episodes) / (t2 - t0), "env_steps_per_s": rollout["env_steps"] / (t2 - t0)}
             with open(csv_path, "a", newline="") as fh:

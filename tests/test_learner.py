@@ -127,3 +127,13 @@ def test_ppo_and_central_critic_runs_resume_exactly(tmp_path, flags):
         json.loads((a / "config.json").read_text())["obs_dim"]).state_dict())
     config = json.loads((a / "config.json").read_text())["args"]
     assert config["critic"] == "central" and config["gae_lambda"] == 0.9
+
+
+def test_comm_cost_is_named_logged_and_refused_without_a_learned_scheduler(tmp_path):
+    bad = run_train(*TINY, "--method", "nocomm", "--comm-cost", "0.5", "--out", str(tmp_path))
+    assert bad.returncode == 2 and "--comm-cost" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+    result = run_train(*TINY, "--comm-cost", "0.5", "--episodes", "4", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    rows = read_rows(tmp_path / "intersection__intnet-cc0.5__0")
+    assert all(0.0 <= float(r["comm_price"]) <= 1.0 for r in rows)
+    assert all(abs(float(r["comm_price"]) - float(r["graph_density_step_mean"])) < 1e-5 for r in rows)
