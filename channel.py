@@ -41,7 +41,7 @@ Modelling choices (the README's "V2V channel" section lists them too):
      q <= 1 needs p <= L / (L + 1) (0.75 for the default L = 3); p = 1 is always Bad.
   6. Random numbers: one uniform u per link and step from the channel's own torch.Generator,
      seeded at each episode start (initial_state) from torch.initial_seed(), i.e. from the
-     episode's torch seed (train.run_episode seeds torch first). So the channel never shifts the
+     episode's torch seed (evaluate.run_episode seeds torch first). So the channel never shifts the
      policy's random stream: the same test episode samples the same actions whatever p is, and at
      p < p' the links dropped at p are a subset of those dropped at p' (u < p): a common random
      numbers design for the robustness sweep. The u are returned as draws["channel_u"], so a

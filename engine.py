@@ -1881,7 +1881,7 @@ def make_batch(backend: str, scenario: str, n_envs: int, seed: int | None = 0, e
 class EngineParallelEnv:
     """One engine env behind env.py's PettingZoo ParallelEnv interface (make_env's): reset(seed),
     step({agent: action}) with the same observations, rewards, flags, infos, comm_mask,
-    active_mask and episode_metrics as env.py, so code written for env.py (train.run_episode,
+    active_mask and episode_metrics as env.py, so code written for env.py (evaluate.run_episode,
     evaluate.py, policies.py) runs on the engine unchanged. `core` is a mirror() of the state in
     highway-env objects (rules.py's privileged policies read it); rendering needs env.make_env."""
 

@@ -335,6 +335,138 @@ def default_n(scenario: str) -> int:
 
 
 # ----------------------------------------------------------------------------------------------
+# Rollout: one whole episode at B=1, no gradients; everything the learner needs is recorded.
+# ----------------------------------------------------------------------------------------------
+def _stack_agents(values: dict, agents, shape, dtype):
+    """dict agent -> value into an array with the agents on axis 0 (zeros for absent agents)."""
+    out = np.zeros((len(agents),) + shape, dtype=dtype)
+    present = np.zeros(len(agents), dtype=bool)
+    for i, a in enumerate(agents):
+        if a in values:
+            out[i], present[i] = values[a], True
+    return out, present
+
+
+def run_episode(env, model, env_seed: int, torch_seed: int, greedy: bool = False, on_step=None) -> dict:
+    """Play one whole episode with the model at B=1 without gradients (torch.inference_mode).
+
+    Returns numpy arrays (T = episode length, N = CAVs, O = obs size, R = comm rounds):
+      obs (T+1, N, O) float32    observation before each step and the final one (zeros if absent)
+      obs_valid (T+1, N) bool    the env returned an observation for this agent at that time
+      active (T, N) bool         agent acted at step t (in env.agents before the step)
+      next_alive (T, N) bool     agent acted at t and was neither terminated nor absent after it
+      comm_mask (T, N, N) bool   env.comm_mask the decision at t was taken with
+      actions (T, N) int64, log_prob, entropy, value (T, N) float32 (the policy's, at each decision)
+      rewards (T, N) float32         the PettingZoo rewards (acting agents only; 0 elsewhere)
+      cav_rewards (T, N) float32     every CAV's reward, arrived ones included (infos["cav_rewards"])
+      team_reward (T,) float32; tail_steps (T,) int64, tail_reward (T,) float32: nonzero at the last
+                                 step of an episode that ended because every CAV arrived (env.py v2)
+      adjacency (T, R, N, N) bool  links used (sent) in each comm round (R = 0 for No-Comm)
+      delivered (T, R, N, N) bool  links whose packet arrived (a V2V channel, channel.py; = adjacency without)
+      draws dict[str, (T, ...)]  the model's out.draws, B axis removed, to replay the exact rollout
+      metrics dict               env.episode_metrics plus graph-density counts, links delivered and bytes sent
+                                 (channel.round_bytes: one packet per link of the graph sent, float32)
+    `on_step(env, t, out, comm_mask, active)`, if given, is called before each env.step (render).
+    """
+    torch.manual_seed(torch_seed)
+    agents = list(env.possible_agents)
+    obs_dim = env.observation_space(agents[0]).shape[0]
+    obs_dict, _ = env.reset(seed=env_seed)
+    obs, valid = _stack_agents(obs_dict, agents, (obs_dim,), np.float32)
+    record = {k: [] for k in ("active", "next_alive", "comm_mask", "actions", "log_prob", "rewards", "team_reward",
+                              "cav_rewards", "tail_steps", "tail_reward", "entropy", "value", "adjacency", "delivered")}
+    obs_list, valid_list, draws_list = [obs], [valid], []
+    state = model.initial_state(1, len(agents))
+    t = 0
+    with torch.inference_mode():  # no autograd bookkeeping at all (faster than no_grad)
+        while env.agents:
+            active = np.array([a in env.agents for a in agents])
+            comm = np.asarray(env.comm_mask, dtype=bool).copy()
+            out, state = model(torch.from_numpy(obs)[None], state, torch.from_numpy(comm)[None],
+                               torch.from_numpy(active)[None], greedy=greedy)
+            if on_step is not None:
+                on_step(env, t, out, comm, active)
+            action = out.action[0].numpy()
+            obs_dict, rewards, terms, truncs, infos = env.step({a: int(action[i]) for i, a in enumerate(agents) if active[i]})
+            obs, valid = _stack_agents(obs_dict, agents, (obs_dim,), np.float32)
+            terminated, _ = _stack_agents(terms, agents, (), bool)
+            info = next(iter(infos.values()))  # the team-level entries are the same in every agent's info
+            record["active"].append(active)
+            record["next_alive"].append(active & valid & ~terminated)
+            record["comm_mask"].append(comm)
+            record["actions"].append(action.astype(np.int64))
+            record["log_prob"].append(out.log_prob[0].numpy().astype(np.float32))
+            record["entropy"].append(out.entropy[0].numpy().astype(np.float32))
+            record["value"].append(out.value[0].numpy().astype(np.float32))
+            record["rewards"].append(_stack_agents(rewards, agents, (), np.float32)[0])
+            record["team_reward"].append(np.float32(info["team_reward"]))
+            record["cav_rewards"].append(np.asarray(info["cav_rewards"], dtype=np.float32))
+            record["tail_steps"].append(np.int64(info["tail_steps"]))
+            record["tail_reward"].append(np.float32(info.get("tail_reward", 0.0)))
+            adj = [a[0].numpy() > 0.5 for a in out.adjacency]
+            record["adjacency"].append(np.stack(adj) if adj else np.zeros((0, len(agents), len(agents)), dtype=bool))
+            got = adj if out.delivered is None else [a[0].numpy() > 0.5 for a in out.delivered]
+            record["delivered"].append(np.stack(got) if got else np.zeros((0, len(agents), len(agents)), dtype=bool))
+            draws_list.append({k: v[0].numpy() for k, v in out.draws.items()})
+            obs_list.append(obs)
+            valid_list.append(valid)
+            t += 1
+    episode = {k: np.stack(v) for k, v in record.items()}
+    episode["obs"], episode["obs_valid"] = np.stack(obs_list), np.stack(valid_list)
+    episode["draws"] = {k: np.stack([d[k] for d in draws_list]) for k in draws_list[0]}
+    used, possible, outside = train.link_counts(episode["adjacency"], episode["comm_mask"])
+    delivered, _, _ = train.link_counts(episode["delivered"], episode["comm_mask"])
+    layout = model.payload_layout()  # what one agent sends per step, round by round (channel.py)
+    import channel
+
+    metrics = dict(env.episode_metrics)
+    metrics.update(links_used=int(used.sum()), links_possible=int(possible.sum() * used.shape[1]),
+                   links_outside_range=int(outside.sum()), comm_rounds=int(used.shape[1]),
+                   links_delivered=int(delivered.sum()), payload_bytes=channel.bytes_per_agent_step(layout),
+                   bytes_sent=float((used * channel.round_bytes(layout, used.shape[1])).sum()))
+    episode["metrics"] = metrics
+    return episode
+
+
+# ----------------------------------------------------------------------------------------------
+# Evaluation workers (evaluate.py): a multiprocessing Pool; each keeps an env.py env and a model.
+# ----------------------------------------------------------------------------------------------
+_worker: dict = {}
+
+
+def build_env_and_model(method: str, env_spec: dict, cfg_dict: dict, state_dict: Optional[dict] = None):
+    """One env and one model (weights from `state_dict`, numpy arrays, if given) for rollouts."""
+    import intnet
+
+    env = train.make_env(env_spec["scenario"], n_cavs=env_spec.get("n_cavs"), render_mode=env_spec.get("render_mode"),
+                   version=env_spec.get("version", "v2"), backend=env_spec.get("backend", "highway-env"))
+    agent = env.possible_agents[0]
+    model = train.build_model(method, env.observation_space(agent).shape[0], env.action_space(agent).n, intnet.IntNetConfig(**cfg_dict))
+    if state_dict is not None:
+        model.load_state_dict({k: torch.from_numpy(v) for k, v in state_dict.items()})
+    model.eval()
+    return env, model
+
+
+def init_worker(method: str, env_spec: dict, cfg_dict: dict, state_dict: Optional[dict] = None) -> None:
+    """Pool initializer: one thread, ignore Ctrl-C (the learner handles it), build env + model."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    torch.set_num_threads(1)
+    env, model = build_env_and_model(method, env_spec, cfg_dict, state_dict)
+    _worker.update(env=env, model=model)
+
+
+def eval_episode(task: tuple) -> dict:
+    """Evaluation episode i with the worker's model (evaluate.py): seeds from eval_seeds(i)."""
+    i, greedy = task
+    episode = run_episode(_worker["env"], _worker["model"], *train.eval_seeds(i), greedy=greedy)
+    episode["index"] = i
+    return episode
+
+
+
+
+# ----------------------------------------------------------------------------------------------
 # 2. Evaluation of one checkpoint
 # ----------------------------------------------------------------------------------------------
 def load_run(run: dict):
@@ -389,14 +521,14 @@ def evaluate_run(run: dict, args: Args, channel: Optional[dict] = None) -> dict:
     tasks = [(i, args.greedy) for i in range(args.episodes)]
     bar = dict(total=len(tasks), unit="ep", desc=run["name"], dynamic_ncols=True, leave=False)
     if args.workers == 1:
-        env, model = train.build_env_and_model(method, spec, cfg, state)
-        episodes = [train.run_episode(env, model, *train.eval_seeds(i), greedy=args.greedy) for i, _ in tqdm(tasks, **bar)]
+        env, model = build_env_and_model(method, spec, cfg, state)
+        episodes = [run_episode(env, model, *train.eval_seeds(i), greedy=args.greedy) for i, _ in tqdm(tasks, **bar)]
         env.close()
     else:
         workers = min(args.workers or train.available_cores(), args.episodes)
-        with multiprocessing.get_context("spawn").Pool(workers, initializer=train.init_worker,
+        with multiprocessing.get_context("spawn").Pool(workers, initializer=init_worker,
                                                        initargs=(method, spec, cfg, state)) as pool:
-            episodes = list(tqdm(pool.imap(train.eval_episode, tasks, chunksize=1), **bar))
+            episodes = list(tqdm(pool.imap(eval_episode, tasks, chunksize=1), **bar))
     reward_type = run["config"].get("reward_type", "team")
     result = {"run": run["name"], **run_key(run), "eval_channel": label, **channel, "trained_episodes": trained,
               **summarise(episodes, args, reward_type=reward_type, gamma=run["config"]["args"]["gamma"],
@@ -463,7 +595,7 @@ def summarise(episodes: list[dict], args: Args, reward_type: Optional[str] = Non
 
 def play_reference_episode(env, policy, episode_index: int) -> dict:
     """One test episode (env seed 10**9 + i, policy seed i) of a reference policy, recorded like
-    train.run_episode records a learned one (the fields summarise() reads)."""
+    run_episode records a learned one (the fields summarise() reads)."""
     env_seed, _ = train.eval_seeds(episode_index)
     agents = list(env.possible_agents)
     env.reset(seed=env_seed)
@@ -1458,8 +1590,8 @@ def plot_comm_heatmaps(run: dict, args: Args) -> Optional[str]:
     import matplotlib.pyplot as plt
 
     method, spec, cfg, state, _ = load_run(run)
-    env, model = train.build_env_and_model(method, spec, cfg, state)
-    episode = train.run_episode(env, model, *train.eval_seeds(args.render_episode), greedy=args.greedy)
+    env, model = build_env_and_model(method, spec, cfg, state)
+    episode = run_episode(env, model, *train.eval_seeds(args.render_episode), greedy=args.greedy)
     env.close()
     rounds = episode["adjacency"].shape[1]
     if rounds == 0:
@@ -1503,7 +1635,7 @@ def render_gif(run: dict, args: Args) -> str:
     from PIL import Image, ImageDraw
 
     method, spec, cfg, state, _ = load_run(run)
-    env, model = train.build_env_and_model(method, {**spec, "render_mode": "rgb_array"}, cfg, state)
+    env, model = build_env_and_model(method, {**spec, "render_mode": "rgb_array"}, cfg, state)
     frames = []
     colours = [(30, 110, 255), (255, 140, 0), (200, 0, 200)]
 
@@ -1532,7 +1664,7 @@ def render_gif(run: dict, args: Args) -> str:
         canvas.text((5, 5), f"{run['name']}  step {t}", fill=(0, 0, 0))
         frames.append(image)
 
-    episode = train.run_episode(env, model, *train.eval_seeds(args.render_episode), greedy=args.greedy, on_step=draw)
+    episode = run_episode(env, model, *train.eval_seeds(args.render_episode), greedy=args.greedy, on_step=draw)
     final = enlarged(env.render())
     m = episode["metrics"]
     ImageDraw.Draw(final).text((5, 5), f"end: arrived_all={m['arrived_all']} collided={m['collided']}", fill=(0, 0, 0))

@@ -90,6 +90,12 @@ def ppo_policy_loss(log_prob: Tensor, old_log_prob: Tensor, advantages: Tensor, 
     return -(surrogate * mask).sum() / count, clipped.detach()
 
 
+def restart_rows(state: dict, initial: dict, rows: Tensor) -> dict:
+    """The recurrent state with the rows where a new episode starts set back to initial_state (the one restart
+    rule of train.collect_rollout and of replay_rollout)."""
+    return {k: torch.where(rows.view(-1, *[1] * (v.dim() - 1)), initial[k], v) for k, v in state.items()}
+
+
 def replay_rollout(model, rollout: dict, rows: Tensor) -> dict:
     """Re-run `model` over the recorded steps of streams `rows` with the recorded draws.
 
@@ -99,8 +105,6 @@ def replay_rollout(model, rollout: dict, rows: Tensor) -> dict:
     recurrent state restarts where an episode ended, as in train.collect_rollout.
     -> {"log_prob", "entropy", "value": (b, T, N), "predicted": (b, T, N, O) or None, "link_usage": (b, T, 2) or None}
     """
-    from train import restart_rows  # the one restart rule of the rollout
-
     obs, comm, active, ends = (rollout[k][rows] for k in ("obs", "comm_mask", "active", "ends"))
     draws = {k: v[rows] for k, v in rollout["draws"].items()}
     b, T, N = active.shape

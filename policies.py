@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-ACTIONS = {"LANE_LEFT": 0, "IDLE": 1, "LANE_RIGHT": 2, "FASTER": 3, "SLOWER": 4}
+from actions import ACTIONS
 ACTION_NAMES = {v: k for k, v in ACTIONS.items()}
 
 
@@ -55,8 +55,7 @@ class RandomPolicy:
 
 
 def rule_policies() -> dict[str, type]:
-    """scenario -> its privileged rule policy class (rules.py; imported here on first use, since
-    rules.py itself imports ACTIONS from this file)."""
+    """scenario -> its privileged rule policy class (rules.py, imported on first use: it pulls in highway-env)."""
     import rules
 
     return {"highway": rules.HighwayRule, "intersection": rules.IntersectionRule, "merge": rules.MergeRule,

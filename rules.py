@@ -40,7 +40,7 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
-from policies import ACTIONS
+from actions import ACTIONS
 
 LEFT, IDLE, RIGHT = ACTIONS["LANE_LEFT"], ACTIONS["IDLE"], ACTIONS["LANE_RIGHT"]
 FASTER, SLOWER = ACTIONS["FASTER"], ACTIONS["SLOWER"]

@@ -2,14 +2,15 @@
 
 One file, read top to bottom (CleanRL style):
   1. `Args`        the whole configuration, one documented field each; `--help` is built from it.
-  2. evaluation    `run_episode` plays one whole episode of env.py at B=1 without gradients
-                   (evaluate.py's rollout, with its worker pool helpers).
-  3. rollout       `collect_rollout` steps B streams (envs) in lockstep, one batched forward per
+  2. rollout       `collect_rollout` steps B streams (envs) in lockstep, one batched forward per
                    step for all B*N agents with gradients kept; each stream plays whole episodes
                    until it has batch_size env steps. The envs are engine.py's compiled twin of
                    env.py by default (`--backend engine`) or B env.py envs (`--backend highway-env`).
-  4. losses        Eq. (7) + Eq. (6) on the rollout's (B, T, N) tensors; one optimiser step.
-  5. main loop     progress bar, CSV + TensorBoard logs, atomic checkpoints, exact --resume, NaN guard.
+  3. losses        Eq. (7) + Eq. (6) on the rollout's (B, T, N) tensors; one optimiser step
+                   (`a2c_update`, the paper's), or PPO's epochs over the replayed rollout
+                   (`ppo_update`, `--algo ppo`; learner.py holds GAE, PPO and the centralised critic).
+  4. main loop     progress bar, CSV + TensorBoard logs, atomic checkpoints, exact --resume, NaN guard.
+The evaluation rollout (one env.py episode at B = 1, no gradients) lives in evaluate.py.
 
 Shapes: B streams (envs stepped together), T time steps, N agents (CAVs), O observation size,
 A actions, R communication rounds.
@@ -60,7 +61,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from policies import ACTIONS
+from actions import ACTIONS
 
 METHODS = {
     # --method -> (module, class). The training loop below never looks at the method name again.
@@ -81,7 +82,7 @@ CHANNEL_MODELS = ("independent", "gilbert")  # channel.CHANNEL_MODELS (not impor
 ENV_VERSIONS = ("v2", "v1")  # env.VERSIONS (not imported here: env.py pulls in highway-env)
 EVAL_SEED_OFFSET = 10**9
 """Evaluation episode i uses env seed EVAL_SEED_OFFSET + i; training env seeds are < 10**9."""
-ACTION_NAMES = tuple(ACTIONS)  # env.py's meta-actions 0..4, in index order (policies.ACTIONS)
+ACTION_NAMES = tuple(ACTIONS)  # env.py's meta-actions 0..4, in index order (actions.ACTIONS)
 ACTION_SHARE_FIELDS = [f"share_{a}" for a in ACTION_NAMES]
 """progress.csv / runs.csv: fraction of active agent-steps taking each action (a constant policy shows as 1.0)."""
 BACKENDS = ("engine", "highway-env")  # engine.BACKENDS (not imported here: keeps --help light)
@@ -404,18 +405,8 @@ def eval_seeds(episode_index: int) -> tuple[int, int]:
 
 
 # ----------------------------------------------------------------------------------------------
-# Rollout: one whole episode at B=1, no gradients; everything the learner needs is recorded.
+# Graph density ingredients (training logs and evaluation).
 # ----------------------------------------------------------------------------------------------
-def _stack_agents(values: dict, agents, shape, dtype):
-    """dict agent -> value into an array with the agents on axis 0 (zeros for absent agents)."""
-    out = np.zeros((len(agents),) + shape, dtype=dtype)
-    present = np.zeros(len(agents), dtype=bool)
-    for i, a in enumerate(agents):
-        if a in values:
-            out[i], present[i] = values[a], True
-    return out, present
-
-
 def link_counts(adjacency: np.ndarray, comm_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Graph density ingredients of one episode.
 
@@ -431,123 +422,6 @@ def link_counts(adjacency: np.ndarray, comm_mask: np.ndarray) -> tuple[np.ndarra
     return used, possible, outside
 
 
-def run_episode(env, model, env_seed: int, torch_seed: int, greedy: bool = False, on_step=None) -> dict:
-    """Play one whole episode with the model at B=1 without gradients (torch.inference_mode).
-
-    Returns numpy arrays (T = episode length, N = CAVs, O = obs size, R = comm rounds):
-      obs (T+1, N, O) float32    observation before each step and the final one (zeros if absent)
-      obs_valid (T+1, N) bool    the env returned an observation for this agent at that time
-      active (T, N) bool         agent acted at step t (in env.agents before the step)
-      next_alive (T, N) bool     agent acted at t and was neither terminated nor absent after it
-      comm_mask (T, N, N) bool   env.comm_mask the decision at t was taken with
-      actions (T, N) int64, log_prob, entropy, value (T, N) float32 (the policy's, at each decision)
-      rewards (T, N) float32         the PettingZoo rewards (acting agents only; 0 elsewhere)
-      cav_rewards (T, N) float32     every CAV's reward, arrived ones included (infos["cav_rewards"])
-      team_reward (T,) float32; tail_steps (T,) int64, tail_reward (T,) float32: nonzero at the last
-                                 step of an episode that ended because every CAV arrived (env.py v2)
-      adjacency (T, R, N, N) bool  links used (sent) in each comm round (R = 0 for No-Comm)
-      delivered (T, R, N, N) bool  links whose packet arrived (a V2V channel, channel.py; = adjacency without)
-      draws dict[str, (T, ...)]  the model's out.draws, B axis removed, to replay the exact rollout
-      metrics dict               env.episode_metrics plus graph-density counts, links delivered and bytes sent
-                                 (channel.round_bytes: one packet per link of the graph sent, float32)
-    `on_step(env, t, out, comm_mask, active)`, if given, is called before each env.step (render).
-    """
-    torch.manual_seed(torch_seed)
-    agents = list(env.possible_agents)
-    obs_dim = env.observation_space(agents[0]).shape[0]
-    obs_dict, _ = env.reset(seed=env_seed)
-    obs, valid = _stack_agents(obs_dict, agents, (obs_dim,), np.float32)
-    record = {k: [] for k in ("active", "next_alive", "comm_mask", "actions", "log_prob", "rewards", "team_reward",
-                              "cav_rewards", "tail_steps", "tail_reward", "entropy", "value", "adjacency", "delivered")}
-    obs_list, valid_list, draws_list = [obs], [valid], []
-    state = model.initial_state(1, len(agents))
-    t = 0
-    with torch.inference_mode():  # no autograd bookkeeping at all (faster than no_grad)
-        while env.agents:
-            active = np.array([a in env.agents for a in agents])
-            comm = np.asarray(env.comm_mask, dtype=bool).copy()
-            out, state = model(torch.from_numpy(obs)[None], state, torch.from_numpy(comm)[None],
-                               torch.from_numpy(active)[None], greedy=greedy)
-            if on_step is not None:
-                on_step(env, t, out, comm, active)
-            action = out.action[0].numpy()
-            obs_dict, rewards, terms, truncs, infos = env.step({a: int(action[i]) for i, a in enumerate(agents) if active[i]})
-            obs, valid = _stack_agents(obs_dict, agents, (obs_dim,), np.float32)
-            terminated, _ = _stack_agents(terms, agents, (), bool)
-            info = next(iter(infos.values()))  # the team-level entries are the same in every agent's info
-            record["active"].append(active)
-            record["next_alive"].append(active & valid & ~terminated)
-            record["comm_mask"].append(comm)
-            record["actions"].append(action.astype(np.int64))
-            record["log_prob"].append(out.log_prob[0].numpy().astype(np.float32))
-            record["entropy"].append(out.entropy[0].numpy().astype(np.float32))
-            record["value"].append(out.value[0].numpy().astype(np.float32))
-            record["rewards"].append(_stack_agents(rewards, agents, (), np.float32)[0])
-            record["team_reward"].append(np.float32(info["team_reward"]))
-            record["cav_rewards"].append(np.asarray(info["cav_rewards"], dtype=np.float32))
-            record["tail_steps"].append(np.int64(info["tail_steps"]))
-            record["tail_reward"].append(np.float32(info.get("tail_reward", 0.0)))
-            adj = [a[0].numpy() > 0.5 for a in out.adjacency]
-            record["adjacency"].append(np.stack(adj) if adj else np.zeros((0, len(agents), len(agents)), dtype=bool))
-            got = adj if out.delivered is None else [a[0].numpy() > 0.5 for a in out.delivered]
-            record["delivered"].append(np.stack(got) if got else np.zeros((0, len(agents), len(agents)), dtype=bool))
-            draws_list.append({k: v[0].numpy() for k, v in out.draws.items()})
-            obs_list.append(obs)
-            valid_list.append(valid)
-            t += 1
-    episode = {k: np.stack(v) for k, v in record.items()}
-    episode["obs"], episode["obs_valid"] = np.stack(obs_list), np.stack(valid_list)
-    episode["draws"] = {k: np.stack([d[k] for d in draws_list]) for k in draws_list[0]}
-    used, possible, outside = link_counts(episode["adjacency"], episode["comm_mask"])
-    delivered, _, _ = link_counts(episode["delivered"], episode["comm_mask"])
-    layout = model.payload_layout()  # what one agent sends per step, round by round (channel.py)
-    import channel
-
-    metrics = dict(env.episode_metrics)
-    metrics.update(links_used=int(used.sum()), links_possible=int(possible.sum() * used.shape[1]),
-                   links_outside_range=int(outside.sum()), comm_rounds=int(used.shape[1]),
-                   links_delivered=int(delivered.sum()), payload_bytes=channel.bytes_per_agent_step(layout),
-                   bytes_sent=float((used * channel.round_bytes(layout, used.shape[1])).sum()))
-    episode["metrics"] = metrics
-    return episode
-
-
-# ----------------------------------------------------------------------------------------------
-# Evaluation workers (evaluate.py): a multiprocessing Pool; each keeps an env.py env and a model.
-# ----------------------------------------------------------------------------------------------
-_worker: dict = {}
-
-
-def build_env_and_model(method: str, env_spec: dict, cfg_dict: dict, state_dict: Optional[dict] = None):
-    """One env and one model (weights from `state_dict`, numpy arrays, if given) for rollouts."""
-    import intnet
-
-    env = make_env(env_spec["scenario"], n_cavs=env_spec.get("n_cavs"), render_mode=env_spec.get("render_mode"),
-                   version=env_spec.get("version", "v2"), backend=env_spec.get("backend", "highway-env"))
-    agent = env.possible_agents[0]
-    model = build_model(method, env.observation_space(agent).shape[0], env.action_space(agent).n, intnet.IntNetConfig(**cfg_dict))
-    if state_dict is not None:
-        model.load_state_dict({k: torch.from_numpy(v) for k, v in state_dict.items()})
-    model.eval()
-    return env, model
-
-
-def init_worker(method: str, env_spec: dict, cfg_dict: dict, state_dict: Optional[dict] = None) -> None:
-    """Pool initializer: one thread, ignore Ctrl-C (the learner handles it), build env + model."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    torch.set_num_threads(1)
-    env, model = build_env_and_model(method, env_spec, cfg_dict, state_dict)
-    _worker.update(env=env, model=model)
-
-
-def eval_episode(task: tuple) -> dict:
-    """Evaluation episode i with the worker's model (evaluate.py): seeds from eval_seeds(i)."""
-    i, greedy = task
-    episode = run_episode(_worker["env"], _worker["model"], *eval_seeds(i), greedy=greedy)
-    episode["index"] = i
-    return episode
-
-
 # ----------------------------------------------------------------------------------------------
 # Rollout: B streams in lockstep, one batched forward per step, gradients kept.
 # ----------------------------------------------------------------------------------------------
@@ -558,11 +432,6 @@ def make_envs(args: Args, n_envs: Optional[int] = None):
     spec = env_kwargs(args)
     return engine.make_batch(args.backend, spec.pop("scenario"), n_envs or args.streams, seed=args.seed,
                              episode_seed=lambda k: episode_seeds(args.seed, k)[0], **spec)
-
-
-def restart_rows(state: dict, initial: dict, rows: Tensor) -> dict:
-    """The recurrent state with the rows where a new episode starts set back to initial_state."""
-    return {k: torch.where(rows.view(-1, *[1] * (v.dim() - 1)), initial[k], v) for k, v in state.items()}
 
 
 def collect_rollout(envs, model, quota: int) -> dict:
@@ -586,6 +455,8 @@ def collect_rollout(envs, model, quota: int) -> dict:
       draws                  {key: (B, T, ...)} every random draw of the model (out.draws), to replay it
       episodes               env.py episode metrics of every episode that ended; env_steps (int)
     """
+    import learner
+
     B, N = envs.n_envs, envs.n_agents
     initial = model.initial_state(B, N)
     state = initial
@@ -630,7 +501,7 @@ def collect_rollout(envs, model, quota: int) -> dict:
         running &= ~(res.done & (steps >= quota))
         obs = torch.from_numpy(res.obs)
         if res.done.any():  # new episodes start in those rows: fresh recurrent state there
-            state = restart_rows(state, initial, torch.from_numpy(res.done))
+            state = learner.restart_rows(state, initial, torch.from_numpy(res.done))
     rollout = {k: torch.from_numpy(np.stack(v, axis=1)) for k, v in record.items()}
     for key in ("log_prob", "entropy", "value"):
         rollout[key] = torch.stack(outputs[key], dim=1)
@@ -1040,7 +911,6 @@ def resolve_resume(args: Args, explicit: set) -> tuple[Args, dict]:
 
 def train(args: Args, explicit: frozenset = frozenset()) -> int:
     """Run (or continue) one training run; returns the process exit code."""
-    import intnet
     import env as env_module
 
     ckpt = None

@@ -115,7 +115,7 @@ def test_cache_follows_the_checkpoints_content_not_its_mtime(runs_dir, evaluated
     def no_play(*a, **k):
         raise AssertionError("played an episode: the cache was not used")
 
-    monkeypatch.setattr(train, "run_episode", no_play)
+    monkeypatch.setattr(evaluate, "run_episode", no_play)
     cached = json.loads((copy / "eval_sampled_2.json").read_text())
     assert evaluate.evaluate_run(run, args) == cached
     ckpt = train.load_checkpoint(str(copy / "checkpoint.pt"))
