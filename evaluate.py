@@ -223,8 +223,14 @@ def find_runs(roots: str, only: Optional[str] = None) -> list[dict]:
             cfg_path = os.path.join(path, "config.json")
             if not os.path.isfile(cfg_path) or (globs and not any(fnmatch.fnmatch(os.path.basename(path), g) for g in globs)):
                 continue
-            with open(cfg_path) as fh:
-                config = json.load(fh)
+            try:
+                with open(cfg_path) as fh:
+                    config = json.load(fh)
+                config["args"], config["n_agents"]
+            except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as err:
+                print(f"evaluate.py: skipping {path}: its config.json cannot be read ({type(err).__name__}); "
+                      f"restore it from git or retrain the run", file=sys.stderr)
+                continue
             runs.append({"dir": path, "name": os.path.basename(os.path.normpath(path)), "config": config,
                          "checkpoint": os.path.join(path, "checkpoint.pt")})
     return runs
@@ -1897,7 +1903,11 @@ def evaluate_main(args: Args) -> int:
             if not os.path.exists(run["checkpoint"]):
                 print(f"skipping {run['name']}: no checkpoint.pt yet", file=sys.stderr)
                 continue
-            result = evaluate_run(run, args)
+            try:
+                result = evaluate_run(run, args)
+            except train.DamagedRun as err:
+                print(f"evaluate.py: skipping {run['name']}: {err}", file=sys.stderr)
+                continue
             result = {**result, **training_settings(run, result["trained_episodes"])}
             results.append(result)
         if references:

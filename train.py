@@ -776,11 +776,26 @@ def save_checkpoint(path: str, payload: dict) -> None:
     os.replace(tmp, path)
 
 
+class DamagedRun(ValueError):
+    """A run folder whose checkpoint.pt or config.json cannot be read; the message says which file and what to do."""
+
+
 def load_checkpoint(path: str) -> dict:
+    """A run's checkpoint.pt (given the file or its run folder); DamagedRun (one line) if it cannot be read."""
     if os.path.isdir(path):
         path = os.path.join(path, "checkpoint.pt")
-    # weights_only=False: the checkpoint holds RNG states and the config (our own file, trusted)
-    return torch.load(path, map_location="cpu", weights_only=False)
+    try:
+        # weights_only=False: the checkpoint holds RNG states and the config (our own file, trusted)
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise
+    except Exception as err:  # truncated, zeroed or not a torch file: the unpickler raises many kinds
+        raise DamagedRun(f"{path} cannot be read ({type(err).__name__}: {str(err).splitlines()[0][:80] if str(err) else 'no detail'}); "
+                         f"it is damaged or truncated: retrain the run (its flags are the \"args\" of its config.json) "
+                         f"or restore the file from git (git checkout -- {path})") from None
+    if not isinstance(ckpt, dict) or "model" not in ckpt:
+        raise DamagedRun(f"{path} is not a train.py checkpoint (no model weights in it)")
+    return ckpt
 
 
 CSV_FIELDS = ["update", "episodes", "env_steps", "wall_s", "arrival_rate", "collision_rate", "team_return",

@@ -64,3 +64,26 @@ def test_default_results_folder_sits_in_the_runs_folder():
     assert evaluate.parse_args(["--runs", "results/runs", "--results", "results"]).results == "results"
     one_run = next(p for p in sorted((ROOT / "results" / "runs").iterdir()) if (p / "config.json").exists())
     assert evaluate.parse_args(["--runs", str(one_run)]).results == str(one_run.parent / "results")
+
+
+def test_a_damaged_run_folder_gets_one_line_from_resume_and_evaluate_skips_it(tmp_path):
+    """A truncated checkpoint.pt: train.py --resume and evaluate.py name the file and what to do in one line;
+    evaluate.py skips that run (and one whose config.json is unreadable) and evaluates the others."""
+    tiny = [sys.executable, "train.py", "--scenario", "intersection", "--method", "nocomm", *TINY_TRAIN]
+    for seed in ("0", "1", "2"):
+        result = subprocess.run([*tiny, "--seed", seed, "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                                timeout=300)
+        assert result.returncode == 0, result.stderr
+    damaged = tmp_path / "intersection__nocomm__1" / "checkpoint.pt"
+    damaged.write_bytes(damaged.read_bytes()[:1000])
+    (tmp_path / "intersection__nocomm__2" / "config.json").write_text('{"args": {"scen')
+    resume = subprocess.run([sys.executable, "train.py", "--resume", str(damaged.parent), "--episodes", "8"], cwd=ROOT,
+                            capture_output=True, text=True, timeout=120)
+    assert resume.returncode == 2 and "Traceback" not in resume.stderr
+    assert len(resume.stderr.strip().splitlines()) == 1 and str(damaged) in resume.stderr and "retrain" in resume.stderr
+    result = subprocess.run([sys.executable, "evaluate.py", "--runs", str(tmp_path), "--no-references", *TINY_EVAL],
+                            cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0 and "Traceback" not in result.stderr, result.stderr[-2000:]
+    skipped = [line for line in result.stderr.splitlines() if "skipping" in line]
+    assert len(skipped) == 2 and any(str(damaged) in s for s in skipped) and any("config.json" in s for s in skipped)
+    assert "intersection__nocomm__0: arrival" in result.stdout
