@@ -535,6 +535,7 @@ def evaluate_run(run: dict, args: Args, channel: Optional[dict] = None) -> dict:
         with multiprocessing.get_context("spawn").Pool(workers, initializer=init_worker,
                                                        initargs=(method, spec, cfg, state)) as pool:
             episodes = list(tqdm(pool.imap(eval_episode, tasks, chunksize=1), **bar))
+    critic_values_of(run, episodes)
     reward_type = run["config"].get("reward_type", "team")
     result = {"run": run["name"], **run_key(run), "eval_channel": label, **channel, "trained_episodes": trained,
               **summarise(episodes, args, reward_type=reward_type, gamma=run["config"]["args"]["gamma"],
@@ -542,6 +543,31 @@ def evaluate_run(run: dict, args: Args, channel: Optional[dict] = None) -> dict:
               "checkpoint_sha256": digest, "format": EVAL_FORMAT}
     write_json(cache, result)
     return result
+
+
+def critic_values_of(run: dict, episodes: list[dict]) -> None:
+    """A run trained with --critic central: its policy's own value head was never trained, so each test
+    episode's "value" becomes the centralised critic's (learner.CentralCritic, from the checkpoint) on the
+    recorded observations, and the explained variance of the tables is that critic's. Other runs: unchanged."""
+    if run["config"]["args"].get("critic", "shared") != "central":
+        return
+    import learner
+
+    ckpt = train.load_checkpoint(run["checkpoint"])
+    critic = learner.CentralCritic(run["config"]["obs_dim"], ckpt["model_config"]["enc_hid_size"])
+    critic.load_state_dict(ckpt["critic"])
+    max_steps = default_max_steps(run_key(run)["scenario"])
+    with torch.no_grad():
+        for e in episodes:
+            T = e["active"].shape[0]
+            time_left = 1.0 - torch.arange(T, dtype=torch.float32) / max_steps
+            e["value"] = critic(torch.as_tensor(e["obs"][:T]), torch.as_tensor(e["active"]), time_left).numpy()
+
+
+def default_max_steps(scenario: str) -> int:
+    import env
+
+    return env.SCENARIOS[scenario]["max_steps"]
 
 
 def summarise(episodes: list[dict], args: Args, reward_type: Optional[str] = None, gamma: float = 0.9,

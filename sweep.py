@@ -8,6 +8,7 @@
     python sweep.py table1 --address auto       # fan the runs out over a running Ray cluster
     python sweep.py table1 --only 'intersection__*,merge__*'   # some runs (globs on folder names), glob by glob
     python sweep.py table1 table3                # several tables, in this order (shared runs once)
+    python sweep.py coordination --seeds 0 --episodes 30000 --out runs/coordination   # docs/coordination.md
 
 Each run is one `python train.py ...` process, the exact command the README gives for that table,
 with `--learner-threads 1` (one core per run). A run whose folder already holds a checkpoint is
@@ -63,6 +64,24 @@ TABLE2_CAVS = (2, 4, 6, 8, 10)
 FIG8_HORIZONS = (1, 2, 3, 4, 5, 6)
 PAPER_EPISODES = 100_000  # §IV: IntNet reaches high success by 100k episodes (the baselines need about 200k)
 TABLES = ("table1", "table2", "table3", "fig8")
+EXPERIMENTS = ("coordination",)  # not a table of the paper: docs/coordination.md
+PPO = ("--algo", "ppo", "--gae-lambda", "0.95", "--optimizer", "adam", "--lr", "3e-4", "--batch-size", "50",
+       "--ppo-minibatches", "2", "--entropy-coeff", "0.01", "--value-coeff", "0.5", "--max-grad-norm", "0.5")
+COORDINATION = {
+    # candidate -> train.py flags beside --scenario intersection --method nocomm (docs/coordination.md)
+    "a2c": (),
+    "a2c-gae0.95": ("--gae-lambda", "0.95"),
+    "a2c-central": ("--critic", "central"),
+    "a2c-central-gae0.95": ("--critic", "central", "--gae-lambda", "0.95"),
+    "a2c-individual": ("--reward", "individual"),
+    "a2c-batch100": ("--batch-size", "100"),
+    "a2c-entropy0": ("--entropy-coeff", "0"),
+    "ppo": PPO,
+    "ppo-central": PPO + ("--critic", "central"),
+    "ppo-central-lr1e-3-batch100": ("--algo", "ppo", "--critic", "central", "--gae-lambda", "0.95", "--optimizer", "adam",
+                                    "--lr", "1e-3", "--batch-size", "100", "--ppo-minibatches", "4", "--entropy-coeff",
+                                    "0.01", "--value-coeff", "0.5", "--max-grad-norm", "0.5"),
+}
 
 
 @dataclass(frozen=True)
@@ -78,7 +97,7 @@ class Run:
         import train
 
         args, _ = train.parse_args(list(self.flags))
-        return train.default_run_name(args, env.SCENARIOS[args.scenario]["n_cavs"])
+        return args.run_name or train.default_run_name(args, env.SCENARIOS[args.scenario]["n_cavs"])
 
 
 def table_runs(table: str, seeds) -> list[Run]:
@@ -93,11 +112,15 @@ def table_runs(table: str, seeds) -> list[Run]:
                      for m in ("intnet", "ic3net") for n in TABLE2_CAVS]
         elif table == "table3":
             runs += [Run(("--scenario", "intersection", "--method", "intnet") + extra + seed) for extra in ((), ("--no-scheduler",))]
+        elif table == "coordination":  # one folder per candidate: several share train.py's default name
+            runs += [Run(("--scenario", "intersection", "--method", "nocomm") + flags + seed
+                         + ("--run-name", f"intersection__nocomm-{name}__{s}"))
+                     for name, flags in COORDINATION.items()]
         elif table == "fig8":
             runs += [Run(("--scenario", "merge", "--method", "intnet") + (() if h == 2 else ("--horizon", str(h))) + seed)
                      for h in FIG8_HORIZONS]
         else:
-            raise ValueError(f"unknown table {table!r}; valid: {', '.join(TABLES)} or all")
+            raise ValueError(f"unknown table {table!r}; valid: {', '.join(TABLES + EXPERIMENTS)} or all")
     return runs
 
 
@@ -291,8 +314,9 @@ def run_all(todo: list[tuple[str, list[str], str]], use_ray: bool, address, cpus
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("table", nargs="+", choices=TABLES + ("all",),
-                        help="which tables' runs, in this order (all = every table's; a run shared by two is run once)")
+    parser.add_argument("table", nargs="+", choices=TABLES + EXPERIMENTS + ("all",),
+                        help="which tables' runs, in this order (all = every table's; a run shared by two is run once); "
+                             "coordination: the learner candidates of docs/coordination.md, not a table of the paper")
     parser.add_argument("--seeds", default="0,1,2", help="comma-separated run seeds (the paper: three) (default: 0,1,2)")
     parser.add_argument("--episodes", type=int, default=PAPER_EPISODES,
                         help=f"training budget of every run, in episodes (default: the paper's {PAPER_EPISODES:,})")

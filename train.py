@@ -118,7 +118,7 @@ class Args:
     n_agents: Optional[int] = None
     """number of CAVs (default: the scenario's, Table IV; Table II uses 2..10 in the intersection)"""
     out: str = "runs"
-    """parent folder of the run folder <out>/<scenario>__<method>[-n<N>][-H<h>][-nosched][-r<reward>][-tablev][-lrlinear]__<seed>/ (suffixes only
+    """parent folder of the run folder <out>/<scenario>__<method>[-n<N>][-H<h>][-nosched][-r<reward>][-tablev][-lrlinear][-ppo][-gae<L>][-central][-cc<LAMBDA>]__<seed>/ (suffixes only
     for non-default settings)"""
     resume: Optional[str] = None
     """run folder (or its checkpoint.pt) to continue exactly; --episodes may raise the budget"""

@@ -137,3 +137,26 @@ def test_comm_cost_is_named_logged_and_refused_without_a_learned_scheduler(tmp_p
     rows = read_rows(tmp_path / "intersection__intnet-cc0.5__0")
     assert all(0.0 <= float(r["comm_price"]) <= 1.0 for r in rows)
     assert all(abs(float(r["comm_price"]) - float(r["graph_density_step_mean"])) < 1e-5 for r in rows)
+
+
+def test_evaluation_reads_a_central_runs_values_from_its_critic(tmp_path):
+    """The policy head's value is untrained in a --critic central run: evaluate.py's explained variance must
+    come from the checkpoint's critic on the recorded observations."""
+    import evaluate
+
+    result = run_train(*TINY, "--method", "nocomm", "--critic", "central", "--episodes", "4", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    run = evaluate.find_runs(str(tmp_path))[0]
+    method, spec, cfg, state, _ = evaluate.load_run(run)
+    env, model = evaluate.build_env_and_model(method, {**spec, "backend": "engine"}, cfg, state)
+    episode = evaluate.run_episode(env, model, *train.eval_seeds(0))
+    head = episode["value"].copy()
+    evaluate.critic_values_of(run, [episode])
+    ckpt = train.load_checkpoint(run["checkpoint"])
+    critic = learner.CentralCritic(run["config"]["obs_dim"])
+    critic.load_state_dict(ckpt["critic"])
+    T = episode["active"].shape[0]
+    with torch.no_grad():
+        want = critic(torch.as_tensor(episode["obs"][:T]), torch.as_tensor(episode["active"]),
+                      1.0 - torch.arange(T, dtype=torch.float32) / 15)
+    assert np.allclose(episode["value"], want.numpy(), atol=1e-6) and not np.allclose(episode["value"], head)
