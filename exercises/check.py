@@ -263,8 +263,9 @@ def _check_returns_a2c(answer, reference) -> int:
     loss_cases = [
         ("one agent-step: log_prob -1, V 0.5, R 2, lambda 0.01", (1, 1, 1), torch.ones(1, 1, 1), 0.01,
          "L = (-(R - V) * log_prob + lambda * (R - V)^2) / n_env_steps for one step"),
-        ("2 agents, agent 1 masked at t = 1: only active agent-steps count", (1, 2, 2),
-         torch.tensor([[[1.0, 1.0], [1.0, 0.0]]]), 0.01, "multiply both terms by the mask before summing"),
+        # one env step, so this case tests the mask alone (the step normaliser is the next case's property)
+        ("2 agents in one env step, agent 1 masked: only active agent-steps count", (1, 1, 2),
+         torch.tensor([[[1.0, 0.0]]]), 0.01, "multiply both terms by the mask before summing"),
         ("3 env steps, 2 agents each: divide by env steps (3), not agent-steps (6)", (1, 3, 2), torch.ones(1, 3, 2),
          0.5, "divide by the number of (b, t) with any active agent: (mask.sum(-1) > 0).sum()"),
         ("a batch with every step masked: loss 0, not NaN", (1, 2, 2), torch.zeros(1, 2, 2), 0.01,
