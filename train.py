@@ -479,7 +479,8 @@ def collect_rollout(envs, model, quota: int) -> dict:
         if out.predicted_next_obs is not None:
             outputs["predicted"].append(out.predicted_next_obs)
         if out.link_usage is not None:  # links of the learned graphs, with their straight-through gradient
-            outputs["link_usage"].append(out.link_usage * torch.from_numpy(running)[:, None])
+            # (a copy: `running` changes in place below, and autograd keeps this mask for the backward pass)
+            outputs["link_usage"].append(out.link_usage * torch.tensor(running)[:, None])
         keep("obs", obs.numpy())
         keep("active", active)
         keep("running", running.copy())
@@ -793,8 +794,6 @@ def load_checkpoint(path: str) -> dict:
         raise DamagedRun(f"{path} cannot be read ({type(err).__name__}: {str(err).splitlines()[0][:80] if str(err) else 'no detail'}); "
                          f"it is damaged or truncated: retrain the run (its flags are the \"args\" of its config.json) "
                          f"or restore the file from git (git checkout -- {path})") from None
-    if not isinstance(ckpt, dict) or "model" not in ckpt:
-        raise DamagedRun(f"{path} is not a train.py checkpoint (no model weights in it)")
     return ckpt
 
 
@@ -924,71 +923,53 @@ def resolve_resume(args: Args, explicit: set) -> tuple[Args, dict]:
     return saved, ckpt
 
 
-def train(args: Args, explicit: frozenset = frozenset()) -> int:
-    """Run (or continue) one training run; returns the process exit code."""
+class RunError(ValueError):
+    """A run that cannot start (a bad --resume, an unsupported CAV count, a folder that holds a run): one line."""
+
+
+def open_run(args: Args, explicit: frozenset) -> tuple[Args, Optional[dict], str, dict]:
+    """Resolve --resume, check the scenario with one env, pick and create the run folder.
+    -> (args, checkpoint or None, run folder, dims {obs_dim, n_actions, n_agents}); RunError (one line) otherwise."""
     import env as env_module
 
     ckpt = None
     if args.resume is not None:
         ckpt_file = os.path.join(args.resume, "checkpoint.pt") if os.path.isdir(args.resume) else args.resume
         if not os.path.isfile(ckpt_file):
-            print(f"train.py: error: --resume {args.resume}: no checkpoint.pt there (give a run folder or its checkpoint)",
-                  file=sys.stderr)
-            return EXIT_BAD_ARGS
-        try:
-            args, ckpt = resolve_resume(args, set(explicit))
-        except ValueError as err:
-            print(f"train.py: error: {err}", file=sys.stderr)
-            return EXIT_BAD_ARGS
+            raise RunError(f"--resume {args.resume}: no checkpoint.pt there (give a run folder or its checkpoint)")
+        args, ckpt = resolve_resume(args, set(explicit))
     # Build one env first: a CAV count the scenario does not support fails here, before any work.
-    try:
-        probe = make_env(args.scenario, n_cavs=args.n_agents, version=args.env_version)
-    except ValueError as err:
-        print(f"train.py: error: {err}", file=sys.stderr)
-        return EXIT_BAD_ARGS
+    probe = make_env(args.scenario, n_cavs=args.n_agents, version=args.env_version)
     agent0 = probe.possible_agents[0]
-    obs_dim, n_actions = int(probe.observation_space(agent0).shape[0]), int(probe.action_space(agent0).n)
-    n_agents = len(probe.possible_agents)
+    dims = dict(obs_dim=int(probe.observation_space(agent0).shape[0]), n_actions=int(probe.action_space(agent0).n),
+                n_agents=len(probe.possible_agents))
     probe.close()
     if ckpt is not None:
         run_dir = os.path.dirname(os.path.abspath(args.resume)) if os.path.isfile(args.resume) else os.path.abspath(args.resume)
     else:
         default_n = env_module.SCENARIOS[args.scenario]["n_cavs"]
         run_dir = os.path.join(args.out, args.run_name or default_run_name(args, default_n))
-    ckpt_path = os.path.join(run_dir, "checkpoint.pt")
-    if ckpt is None and os.path.exists(ckpt_path):
-        print(f"train.py: error: {run_dir} already holds a run; continue it with --resume {run_dir}, "
-              f"or pick another --run-name/--out", file=sys.stderr)
-        return EXIT_BAD_ARGS
+    if ckpt is None and os.path.exists(os.path.join(run_dir, "checkpoint.pt")):
+        raise RunError(f"{run_dir} already holds a run; continue it with --resume {run_dir}, or pick another --run-name/--out")
     os.makedirs(run_dir, exist_ok=True)
+    return args, ckpt, run_dir, dims
 
-    torch.set_num_threads(args.learner_threads or available_cores())
-    stop = _StopRequest()  # Ctrl-C and `kill` / a scheduler's stop: the same clean path
-    previous_handlers = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+def build_learner(args: Args, dims: dict):
+    """The model (seeded), the centralised critic (--critic central) and the optimiser over both; --compile
+    compiles the model's forward. -> (model config, model, critic or None, optimizer)"""
     # Seeding (learner side): python, numpy, torch. Rollout seeds derive from (seed, episode index).
     random.seed(args.seed)
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     cfg = model_config(args)
-    model = build_model(args.method, obs_dim, n_actions, cfg)
-    reward_type = model.reward_type if args.reward == "method" else args.reward
-    max_steps = env_module.SCENARIOS[args.scenario]["max_steps"]
+    model = build_model(args.method, dims["obs_dim"], dims["n_actions"], cfg)
     critic = None
     if args.critic == "central":  # MAPPO's centralised value, training time only (learner.py)
         import learner
 
-        critic = learner.CentralCritic(obs_dim, cfg.enc_hid_size)
-    update_rule = ppo_update if args.algo == "ppo" else a2c_update
+        critic = learner.CentralCritic(dims["obs_dim"], cfg.enc_hid_size)
     optimizer = make_optimizer(model, args, critic)
-    if args.backend == "engine":
-        import engine
-
-        if not engine.compiled_cache_exists():
-            print("train.py: compiling the engine (numba), once per machine, about 35 s; later runs start in seconds",
-                  file=sys.stderr, flush=True)
-    envs = make_envs(args)  # the B streams; every update starts each one at a fresh episode
-    progress = dict(episodes=0, updates=0, env_steps=0, wall_s=0.0, episodes_started=0, stream_episodes=None,
-                    lr_anchor=None)
     if args.compile:  # the module's own forward, compiled: its parameters and state_dict stay as they are
         from torch._inductor import config as inductor_config
 
@@ -997,6 +978,14 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
         # multinomial and exponential_ fall back to eager anyway; this keeps it so if inductor changes).
         inductor_config.fallback_random = True
         model.forward = torch.compile(model.forward)
+    return cfg, model, critic, optimizer
+
+
+def restore(ckpt: Optional[dict], args: Args, model, critic, optimizer, envs) -> dict:
+    """The run's progress counters: fresh, or the checkpoint's with its weights, optimiser state and RNG states
+    restored; the B streams start at the episodes the counters say (exactly where a checkpoint left them)."""
+    progress = dict(episodes=0, updates=0, env_steps=0, wall_s=0.0, episodes_started=0, stream_episodes=None,
+                    lr_anchor=None)
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         if critic is not None:
@@ -1016,23 +1005,17 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
         envs.reset()
     else:  # exactly where the checkpoint was: each stream restarts its (unplayed) current episode
         envs.restart(progress["stream_episodes"], progress["episodes_started"])
-    config = {"args": dataclasses.asdict(args), "model_config": dataclasses.asdict(cfg),
-              "obs_dim": obs_dim, "n_actions": n_actions, "n_agents": n_agents, "model_class": ".".join(METHODS[args.method]),
-              "reward_type": reward_type, "torch": torch.__version__}
+    return progress
+
+
+def open_logs(run_dir: str, args: Args, config: dict, resumed: bool, progress: dict):
+    """config.json, progress.csv (on resume, the rows logged after the checkpoint dropped, so the CSV continues
+    exactly) and TensorBoard (x axis = training episodes). -> (csv path, SummaryWriter or None)"""
     with open(os.path.join(run_dir, "config.json"), "w") as fh:
         json.dump(config, fh, indent=2)
-
-    def checkpoint_payload() -> dict:
-        return {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "config": dataclasses.asdict(args),
-                **({} if critic is None else {"critic": critic.state_dict()}),
-                "model_config": dataclasses.asdict(cfg), "method": args.method, "obs_dim": obs_dim,
-                "n_actions": n_actions, "n_agents": n_agents, "episodes": progress["episodes"],
-                "progress": {k: (list(v) if isinstance(v, list) else v) for k, v in progress.items()}, "rng": rng_states()}
-
-    # Logs: on resume, drop rows logged after the checkpoint so the CSV continues exactly.
     csv_path = os.path.join(run_dir, "progress.csv")
     rows = []
-    if ckpt is not None and os.path.exists(csv_path):
+    if resumed and os.path.exists(csv_path):
         with open(csv_path) as fh:
             rows = [r for r in csv.DictReader(fh) if int(r["update"]) <= progress["updates"]]
     with open(csv_path, "w", newline="") as fh:
@@ -1043,19 +1026,73 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
     if args.tensorboard:
         from torch.utils.tensorboard import SummaryWriter
 
-        # x axis = training episodes; on resume, events logged after the checkpoint are dropped
-        tb = SummaryWriter(run_dir, purge_step=progress["episodes"] + 1 if ckpt is not None else None)
+        # on resume, the events logged after the checkpoint are dropped
+        tb = SummaryWriter(run_dir, purge_step=progress["episodes"] + 1 if resumed else None)
         tb.add_text("config", "```\n" + json.dumps(config, indent=2) + "\n```")
+    return csv_path, tb
 
+
+def log_update(csv_path: str, tb, progress: dict, rollout: dict, losses: dict, grad_norm, lr: float,
+               timing: tuple) -> None:
+    """One progress.csv row (and its TensorBoard scalars) for the update that just ended."""
+    t0, t1, t2 = timing
+    n = len(rollout["episodes"])
+    row = {"update": progress["updates"], "episodes": progress["episodes"], "env_steps": progress["env_steps"],
+           "wall_s": round(progress["wall_s"], 3), **update_stats(rollout),
+           "obs_loss": float("nan"), "clip_fraction": float("nan"), "comm_price": float("nan"),
+           **{k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in losses.items()},
+           "grad_norm": float(grad_norm), "lr": lr, "collect_s": round(t1 - t0, 4), "learn_s": round(t2 - t1, 4),
+           "episodes_per_s": n / (t2 - t0), "env_steps_per_s": rollout["env_steps"] / (t2 - t0)}
+    with open(csv_path, "a", newline="") as fh:
+        csv.DictWriter(fh, CSV_FIELDS).writerow({k: row[k] for k in CSV_FIELDS})
+    if tb is not None:
+        for k in CSV_FIELDS[4:]:
+            if not (isinstance(row[k], float) and math.isnan(row[k])):
+                tb.add_scalar(f"train/{k}", row[k], progress["episodes"])
+
+
+def train(args: Args, explicit: frozenset = frozenset()) -> int:
+    """Run (or continue) one training run; returns the process exit code."""
+    import env as env_module
     from tqdm import tqdm
+
+    try:
+        args, ckpt, run_dir, dims = open_run(args, explicit)
+    except ValueError as err:  # RunError, DamagedRun, a --resume conflict, an unsupported CAV count
+        print(f"train.py: error: {err}", file=sys.stderr)
+        return EXIT_BAD_ARGS
+    ckpt_path = os.path.join(run_dir, "checkpoint.pt")
+    torch.set_num_threads(args.learner_threads or available_cores())
+    stop = _StopRequest()  # Ctrl-C and `kill` / a scheduler's stop: the same clean path
+    previous_handlers = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    cfg, model, critic, optimizer = build_learner(args, dims)
+    reward_type = model.reward_type if args.reward == "method" else args.reward
+    max_steps = env_module.SCENARIOS[args.scenario]["max_steps"]
+    update_rule = ppo_update if args.algo == "ppo" else a2c_update
+    if args.backend == "engine":
+        import engine
+
+        if not engine.compiled_cache_exists():
+            print("train.py: compiling the engine (numba), once per machine, about 35 s; later runs start in seconds",
+                  file=sys.stderr, flush=True)
+    envs = make_envs(args)  # the B streams; every update starts each one at a fresh episode
+    progress = restore(ckpt, args, model, critic, optimizer, envs)
+    config = {"args": dataclasses.asdict(args), "model_config": dataclasses.asdict(cfg), **dims,
+              "model_class": ".".join(METHODS[args.method]), "reward_type": reward_type, "torch": torch.__version__}
+    csv_path, tb = open_logs(run_dir, args, config, ckpt is not None, progress)
+
+    def checkpoint_payload() -> dict:
+        return {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "config": dataclasses.asdict(args),
+                **({} if critic is None else {"critic": critic.state_dict()}),
+                "model_config": dataclasses.asdict(cfg), "method": args.method, **dims, "episodes": progress["episodes"],
+                "progress": {k: (list(v) if isinstance(v, list) else v) for k, v in progress.items()}, "rng": rng_states()}
 
     recent = deque(maxlen=100)  # episode metrics for the live progress bar
     bar = tqdm(total=args.episodes, initial=min(progress["episodes"], args.episodes), unit="ep", dynamic_ncols=True,
                desc=f"{args.scenario}/{args.method}/s{args.seed}")
     start, start_wall = time.time(), progress["wall_s"]
     last_ckpt_episodes = progress["episodes"]
-    in_update = False
-    status = 0
+    in_update, status = False, 0
     try:
         while progress["episodes"] < args.episodes:
             # 1. Collect: the B streams in lockstep, whole episodes until each has batch_size steps.
@@ -1076,27 +1113,14 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
                 group["lr"] = lr
             losses, grad_norm = update_rule(model, critic, optimizer, rollout, reward_type, args,
                                             progress["updates"] + 1, max_steps)
-            progress["updates"] += 1
-            progress["episodes"] += len(episodes)
-            progress["env_steps"] += rollout["env_steps"]
-            progress["stream_episodes"] = envs.episode_index.tolist()  # each stream's next, unplayed episode
-            progress["episodes_started"] = int(envs._episodes_started)
-            progress["wall_s"] = start_wall + time.time() - start
+            progress.update(updates=progress["updates"] + 1, episodes=progress["episodes"] + len(episodes),
+                            env_steps=progress["env_steps"] + rollout["env_steps"],
+                            stream_episodes=envs.episode_index.tolist(),  # each stream's next, unplayed episode
+                            episodes_started=int(envs._episodes_started), wall_s=start_wall + time.time() - start)
             t2 = time.time()
 
             # 3. Log: CSV row, TensorBoard scalars, progress bar.
-            stats = update_stats(rollout)
-            row = {"update": progress["updates"], "episodes": progress["episodes"], "env_steps": progress["env_steps"],
-                   "wall_s": round(progress["wall_s"], 3), **stats,
-                   "obs_loss": float("nan"), "clip_fraction": float("nan"), "comm_price": float("nan"), **{k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in losses.items()},
-                   "grad_norm": float(grad_norm), "lr": optimizer.param_groups[0]["lr"], "collect_s": round(t1 - t0, 4), "learn_s": round(t2 - t1, 4),
-                   "episodes_per_s": len(episodes) / (t2 - t0), "env_steps_per_s": rollout["env_steps"] / (t2 - t0)}
-            with open(csv_path, "a", newline="") as fh:
-                csv.DictWriter(fh, CSV_FIELDS).writerow({k: row[k] for k in CSV_FIELDS})
-            if tb is not None:
-                for k in CSV_FIELDS[4:]:
-                    if not (isinstance(row[k], float) and math.isnan(row[k])):
-                        tb.add_scalar(f"train/{k}", row[k], progress["episodes"])
+            log_update(csv_path, tb, progress, rollout, losses, grad_norm, lr, (t0, t1, t2))
             del rollout, losses  # the rollout's autograd graph
             in_update = False  # only now is the update complete, logs included: a checkpoint may record it
             stop.check()

@@ -160,3 +160,13 @@ def test_evaluation_reads_a_central_runs_values_from_its_critic(tmp_path):
         want = critic(torch.as_tensor(episode["obs"][:T]), torch.as_tensor(episode["active"]),
                       1.0 - torch.arange(T, dtype=torch.float32) / 15)
     assert np.allclose(episode["value"], want.numpy(), atol=1e-6) and not np.allclose(episode["value"], head)
+
+
+def test_the_rollouts_link_counts_carry_the_schedulers_gradient():
+    """--comm-cost trains the schedulers through the rollout's link_usage: its gradient must reach them (a mask
+    that aliased the rollout's in-place `running` flags once zeroed it by the end of every rollout)."""
+    args, model, envs, rollout = make_rollout("intnet", streams=2, quota=10, scenario="intersection")
+    used = rollout["link_usage"][..., 0]
+    assert used.sum() > 0
+    grads = torch.autograd.grad(used.sum(), list(model.scheduler.parameters()), allow_unused=True)
+    assert sum(float(g.abs().sum()) for g in grads if g is not None) > 0
