@@ -226,8 +226,7 @@ def find_runs(roots: str, only: Optional[str] = None) -> list[dict]:
             try:
                 with open(cfg_path) as fh:
                     config = json.load(fh)
-                config["args"], config["n_agents"]
-            except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as err:
+            except (json.JSONDecodeError, UnicodeDecodeError) as err:
                 print(f"evaluate.py: skipping {path}: its config.json cannot be read ({type(err).__name__}); "
                       f"restore it from git or retrain the run", file=sys.stderr)
                 continue
