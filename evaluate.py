@@ -555,18 +555,16 @@ def critic_values_of(run: dict, episodes: list[dict]) -> None:
     ckpt = train.load_checkpoint(run["checkpoint"])
     critic = learner.CentralCritic(run["config"]["obs_dim"], ckpt["model_config"]["enc_hid_size"])
     critic.load_state_dict(ckpt["critic"])
-    max_steps = default_max_steps(run_key(run)["scenario"])
-    with torch.no_grad():
-        for e in episodes:
-            T = e["active"].shape[0]
-            time_left = 1.0 - torch.arange(T, dtype=torch.float32) / max_steps
-            e["value"] = critic(torch.as_tensor(e["obs"][:T]), torch.as_tensor(e["active"]), time_left).numpy()
-
-
-def default_max_steps(scenario: str) -> int:
     import env
 
-    return env.SCENARIOS[scenario]["max_steps"]
+    max_steps = env.SCENARIOS[run_key(run)["scenario"]]["max_steps"]
+    with torch.no_grad():
+        for e in episodes:  # one episode as a rollout of one stream (learner.critic_values reads obs, active, ends)
+            T = e["active"].shape[0]
+            ends = torch.zeros(1, T, dtype=torch.bool)
+            ends[0, -1] = True
+            one = {"obs": torch.as_tensor(e["obs"][:T])[None], "active": torch.as_tensor(e["active"])[None], "ends": ends}
+            e["value"] = learner.critic_values(critic, one, max_steps)[0].numpy()
 
 
 def summarise(episodes: list[dict], args: Args, reward_type: Optional[str] = None, gamma: float = 0.9,

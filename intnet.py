@@ -84,8 +84,8 @@ import channel
 __all__ = [
     "IntNetConfig", "StepOutput", "ObservationEncoder", "gat_attention", "GATLayer", "CommScheduler",
     "ObservationPredictor", "PolicyValueHeads", "IntNet", "comm_range_graph", "masked_mean_messages",
-    "replayed", "sample_categorical", "straight_through_link", "link_usage", "discounted_returns", "actor_critic_loss",
-    "communication_price", "obs_prediction_loss",
+    "replayed", "sample_categorical", "straight_through_link", "link_usage", "discounted_returns", "standardized_advantage",
+    "actor_critic_loss", "communication_price", "obs_prediction_loss",
 ]
 
 
@@ -645,6 +645,15 @@ def discounted_returns(rewards: Tensor, mask: Tensor, gamma: float, ends: Option
     return returns
 
 
+def standardized_advantage(advantage: Tensor, mask: Tensor) -> Tensor:
+    """(A - mean) / (std + 1e-8) over the masked (acting) agent-steps (train.py --advantage-norm; not in the paper):
+    the normalisation of actor_critic_loss and of train.ppo_update."""
+    keep = mask.bool()
+    mean = advantage[keep].mean() if keep.any() else advantage.new_zeros(())
+    std = advantage[keep].std() if keep.sum() > 1 else advantage.new_ones(())
+    return (advantage - mean) / (std + 1e-8)
+
+
 def actor_critic_loss(log_prob: Tensor, value: Tensor, returns: Tensor, mask: Tensor, value_coeff: float,
                       normalize_advantage: bool = False) -> Tensor:
     """Eq. (7): L_AC = -sum A log pi(a|o, m) + lambda * sum (R - V)^2, with A = R - V (V detached).
@@ -662,10 +671,7 @@ def actor_critic_loss(log_prob: Tensor, value: Tensor, returns: Tensor, mask: Te
     mask = mask.to(value.dtype)
     advantage = (returns - value).detach()
     if normalize_advantage:
-        keep = mask.bool()
-        mean = advantage[keep].mean() if keep.any() else advantage.new_zeros(())
-        std = advantage[keep].std() if keep.sum() > 1 else advantage.new_ones(())
-        advantage = (advantage - mean) / (std + 1e-8)
+        advantage = standardized_advantage(advantage, mask)
     policy_loss = -(advantage * log_prob * mask).sum()
     value_loss = ((value - returns).pow(2) * mask).sum()
     env_steps = (mask.sum(-1) > 0).sum().clamp(min=1)

@@ -64,14 +64,6 @@ def gae_advantages(rewards: Tensor, values: Tensor, mc_returns: Tensor, active: 
     return advantages, advantages + v_eff
 
 
-def standardize(x: Tensor, mask: Tensor) -> Tensor:
-    """(x - mean) / (std + 1e-8) over the masked entries (intnet.actor_critic_loss's normalisation)."""
-    keep = mask.bool()
-    if keep.sum() < 2:
-        return x
-    return (x - x[keep].mean()) / (x[keep].std() + 1e-8)
-
-
 # ----------------------------------------------------------------------------------------------
 # PPO
 # ----------------------------------------------------------------------------------------------
@@ -96,6 +88,28 @@ def restart_rows(state: dict, initial: dict, rows: Tensor) -> dict:
     return {k: torch.where(rows.view(-1, *[1] * (v.dim() - 1)), initial[k], v) for k, v in state.items()}
 
 
+class StepOutputs:
+    """What a rollout keeps of each step's StepOutput, with gradients: log_prob, entropy, value, the f_obs
+    prediction (IntNet) and the learned graphs' link counts (masked to the streams still running), stacked
+    on a time axis at the end. One gatherer for train.collect_rollout and replay_rollout."""
+
+    def __init__(self):
+        self.steps = {"log_prob": [], "entropy": [], "value": [], "predicted": [], "link_usage": []}
+
+    def add(self, out, running: Tensor) -> None:
+        """One step's outputs; running (B,) bool: the streams that played the step (a tensor of its own)."""
+        for key in ("log_prob", "entropy", "value"):
+            self.steps[key].append(getattr(out, key))
+        if out.predicted_next_obs is not None:
+            self.steps["predicted"].append(out.predicted_next_obs)
+        if out.link_usage is not None:  # links of the learned graphs, with their straight-through gradient
+            self.steps["link_usage"].append(out.link_usage * running[:, None])
+
+    def stacked(self) -> dict:
+        """{key: (B, T, ...)}; predicted and link_usage are None for a model without them."""
+        return {k: torch.stack(v, dim=1) if v else None for k, v in self.steps.items()}
+
+
 def replay_rollout(model, rollout: dict, rows: Tensor) -> dict:
     """Re-run `model` over the recorded steps of streams `rows` with the recorded draws.
 
@@ -111,21 +125,13 @@ def replay_rollout(model, rollout: dict, rows: Tensor) -> dict:
     initial = model.initial_state(b, N)
     state = initial
     running = rollout["running"][rows]
-    outputs = {"log_prob": [], "entropy": [], "value": [], "predicted": [], "link_usage": []}
+    outputs = StepOutputs()
     for t in range(T):
         out, state = model(obs[:, t], state, comm[:, t], active[:, t], draws={k: v[:, t] for k, v in draws.items()})
-        for key in ("log_prob", "entropy", "value"):
-            outputs[key].append(getattr(out, key))
-        if out.predicted_next_obs is not None:
-            outputs["predicted"].append(out.predicted_next_obs)
-        if out.link_usage is not None:
-            outputs["link_usage"].append(out.link_usage * running[:, t, None])
+        outputs.add(out, running[:, t])
         if ends[:, t].any():
             state = restart_rows(state, initial, ends[:, t])
-    replay = {k: torch.stack(v, dim=1) for k, v in outputs.items() if v}
-    replay.setdefault("predicted", None)
-    replay.setdefault("link_usage", None)
-    return replay
+    return outputs.stacked()
 
 
 # ----------------------------------------------------------------------------------------------

@@ -463,7 +463,7 @@ def collect_rollout(envs, model, quota: int) -> dict:
     obs = torch.from_numpy(envs.obs.copy())
     steps = np.zeros(B, dtype=np.int64)
     running = np.ones(B, dtype=bool)
-    record, outputs, episodes, drawn = {}, {"log_prob": [], "entropy": [], "value": [], "predicted": [], "link_usage": []}, [], []
+    record, outputs, episodes, drawn = {}, learner.StepOutputs(), [], []
 
     def keep(key, value):
         record.setdefault(key, []).append(value)
@@ -474,13 +474,8 @@ def collect_rollout(envs, model, quota: int) -> dict:
         out, state = model(obs, state, torch.from_numpy(comm), torch.from_numpy(active))
         actions = out.action.numpy()
         res = envs.step(actions, running)
-        for key in ("log_prob", "entropy", "value"):
-            outputs[key].append(getattr(out, key))
-        if out.predicted_next_obs is not None:
-            outputs["predicted"].append(out.predicted_next_obs)
-        if out.link_usage is not None:  # links of the learned graphs, with their straight-through gradient
-            # (a copy: `running` changes in place below, and autograd keeps this mask for the backward pass)
-            outputs["link_usage"].append(out.link_usage * torch.tensor(running)[:, None])
+        # (a copy of `running`: it changes in place below, and autograd keeps the mask for the backward pass)
+        outputs.add(out, torch.tensor(running))
         keep("obs", obs.numpy())
         keep("active", active)
         keep("running", running.copy())
@@ -504,10 +499,7 @@ def collect_rollout(envs, model, quota: int) -> dict:
         if res.done.any():  # new episodes start in those rows: fresh recurrent state there
             state = learner.restart_rows(state, initial, torch.from_numpy(res.done))
     rollout = {k: torch.from_numpy(np.stack(v, axis=1)) for k, v in record.items()}
-    for key in ("log_prob", "entropy", "value"):
-        rollout[key] = torch.stack(outputs[key], dim=1)
-    rollout["predicted"] = torch.stack(outputs["predicted"], dim=1) if outputs["predicted"] else None
-    rollout["link_usage"] = torch.stack(outputs["link_usage"], dim=1) if outputs["link_usage"] else None
+    rollout.update(outputs.stacked())
     rollout["draws"] = {k: torch.stack([torch.as_tensor(d[k]) for d in drawn], dim=1).detach() for k in drawn[0]}
     rollout["episodes"], rollout["env_steps"] = episodes, int(steps.sum())
     return rollout
@@ -676,7 +668,7 @@ def ppo_update(model, critic, optimizer, rollout: dict, reward_type: str, args: 
     advantages, targets = learner.gae_advantages(rewards, old_value, returns, active, rollout["ends"], args.gamma,
                                                  args.gae_lambda)
     if args.advantage_norm:
-        advantages = learner.standardize(advantages, mask)
+        advantages = intnet.standardized_advantage(advantages, mask)
     params, clipped = trained_parameters(model, critic), []
     for epoch in range(args.ppo_epochs):
         for rows in torch.randperm(active.shape[0]).chunk(args.ppo_minibatches):
