@@ -9,7 +9,7 @@ active agents within comm range (intnet.comm_range_graph). Each reports, in out.
 it actually used in each communication round (one (B, N, N) 0/1 matrix per round, [i, j] = 1 when i
 received from j), so graph density is comparable across methods.
 
-Choices (one line each; the README lists them):
+Choices (one line each; docs/baselines.md lists them):
   - CommNet/IC3Net/No-Comm heads read h only (IC3Net's CommNetMLP): their message enters the LSTM input.
   - The received message is the mean over the senders actually heard (in range, active, gate open); IC3Net's
     code divides by (alive agents - 1), which is the same without range limits or closed gates.

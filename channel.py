@@ -17,7 +17,7 @@ graph (the scheduler's, or the comm-range graph of CommNet/IC3Net) and what read
                      content of step t - d, for every round of the step (IntNet's two rounds and
                      the rounds of its imagined steps, MAGIC's two, each CommNet/IC3Net pass).
 
-Modelling choices (the README's "V2V channel" section lists them too):
+Modelling choices (docs/channel.md lists them too):
   1. The graph of step t decides which links are read at t (scheduled, in range, both agents
      active at t); the channel decides which of them arrive and how old their content is. So the
      range and activity masks of step t always apply, a drop never adds a link, and a stale

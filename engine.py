@@ -1,4 +1,4 @@
-"""A batched, compiled twin of env.py: B copies of one scenario stepped at once (issue 9).
+"""A batched, compiled twin of env.py: B copies of one scenario stepped at once (docs/engine.md).
 
 env.py (highway-env 1.12.1) is the reference simulator; this file re-implements exactly what one
 of its steps does, for arrays of shape (B, vehicles, ...) in float64, with numba-compiled loops

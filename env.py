@@ -62,9 +62,10 @@ early and the steps it skips (`infos[a]["tail_steps"]`, each worth `infos[a]["ta
 every CAV) count in `episode_metrics` as if they had been played; train.py adds their
 discounted value to the returns.
 
-version "v1" (session 1, reproduces the runs committed before v2): r_i = w_speed * clip((v -
-v_min) / (v_max - v_min), 0, 1) + w_col * crashed + w_arr * arrived_now + w_merge * r_merge,
-over the scenario's speed range; an arrived CAV earns nothing after its arrival step.
+version "v1" (the first scenario definition, kept so that runs trained with it can be
+re-evaluated): r_i = w_speed * clip((v - v_min) / (v_max - v_min), 0, 1) + w_col * crashed
++ w_arr * arrived_now + w_merge * r_merge, over the scenario's speed range; an arrived CAV
+earns nothing after its arrival step.
 
 r_merge is highway-env MergeEnv's merging cost: the sum over vehicles on the merge lane
 ("b","c",2) of (target_speed - speed) / target_speed (the same for every agent).
@@ -141,8 +142,8 @@ SCENARIOS: dict[str, dict] = {
     ),
 }
 
-# Choices the paper leaves open, written down once (also in the README):
-# A documented variant of Table IV's highway (issue 8, item 6), reported as an extra column: on
+# Choices the paper leaves open, written down once (also in docs/scenarios.md):
+# A documented variant of Table IV's highway, reported as an extra column: on
 # the 800 m highway a CAV that just holds the minimum speed (20 m/s x 40 s) arrives, so "always
 # SLOWER" reaches 92% and the column cannot tell methods apart. At 1000 m (= mid speed x 40 s) a
 # CAV must average 25 m/s: it has to overtake the slower human drivers instead of queueing behind
@@ -155,8 +156,8 @@ MIN_SPAWN_GAP = 15.0  # [m] minimum centre distance between spawned vehicles in 
 # make_env's override keys, with what each means.
 VERSIONS = {
     "v2": "highway-env's reward per scenario, arrival that pays, a solvable intersection (default)",
-    "v1": "session 1's definition: raw weighted reward, arrived CAVs earn nothing, Table IV-only "
-    "intersection geometry (reproduces the runs committed before the v2 change)",
+    "v1": "the first definition: raw weighted reward, arrived CAVs earn nothing, Table IV-only "
+    "intersection geometry (kept so that runs trained with it can be re-evaluated)",
 }
 
 OVERRIDES = {
@@ -763,7 +764,7 @@ class IntersectionScenario(_MultiAgentDriving, IntersectionEnv):
     - "v1": every CAV 60 m along its 100 m approach lane (+-2 m), 15 m further back per extra
       wave of four, arrived 25 m along the exit lane (highway-env's `has_arrived`). The four
       CAVs are ~40 m before the box at nearly the same moment: a privileged reservation
-      planner reached 37-51% arrival in 15 steps (issue 8), below the paper's learned rows.
+      planner reached 37-51% arrival in 15 steps, below the paper's learned rows.
     - "v2" (default): the CAVs come to the box one after another. Their order is a random
       permutation; the first starts V2_START m along its 100 m approach lane (which ends at the
       box), each next one V2_SPACING m further back, and CAVs on the
@@ -777,10 +778,10 @@ class IntersectionScenario(_MultiAgentDriving, IntersectionEnv):
 
     scenario = "intersection"
     # exit = (entry + offset) % 4; roads 0 south, 1 west, 2 north, 3 east (highway-env), so coming
-    # from the south, exit 1 (west) is a left turn. (Named right/left before v2; values unchanged.)
+    # from the south, exit 1 (west) is a left turn.
     TURNS = {1: "left", 2: "straight", 3: "right"}
 
-    # v2 geometry (issue 8). The approach lane o{k} -> ir{k} is 100 m long and ends at the box.
+    # v2 geometry. The approach lane o{k} -> ir{k} is 100 m long and ends at the box.
     V2_START = 95.0  # [m] along the approach lane: the first CAV is 5 m before the box
     V2_SPACING = 5.0  # [m] between consecutive CAVs in the random order (0.56 s at 9 m/s)
     V2_SAME_ROAD_GAP = 12.0  # [m] at least, between centres of CAVs on one approach road

@@ -69,7 +69,7 @@ TABLE2_CAVS = [2, 4, 6, 8, 10]
 FIG8_HORIZONS = [1, 2, 3, 4, 5, 6]
 EVAL_FORMAT = 4  # cached evaluations of an older format are recomputed (3: v1 individual-reward critics judged on
 # v1 rewards; 4: bytes and links delivered)
-SWEEP_LOSSES = "0,0.1,0.2,0.3,0.5,1"  # issue 14's grid of packet loss p (+ 1: nothing received) ...
+SWEEP_LOSSES = "0,0.1,0.2,0.3,0.5,1"  # the default grid of packet loss p (+ 1: nothing received) ...
 SWEEP_DELAYS = "0,1,2"              # ... and delay d (steps)
 
 
@@ -108,13 +108,15 @@ class Args:
     """simulator of the test episodes: highway-env (env.py, the reference; default) | engine (engine.py,
     the same episodes compiled, faster; its evaluations are cached apart). Rendering uses env.py"""
     references: bool = True
-    """evaluate the reference policies (each constant action, uniform random, the privileged rule policy of
-    policies.py) on the same test seeds for the scenarios and CAV counts of the evaluated runs, cached under
-    --results/reference, and print them beside every run (its verdict against the best constant action) and in
-    Tables I and II; --no-references skips them: faster, but no floors, no verdicts, no constant twins"""
+    """skip the reference policies (each constant action, uniform random, the privileged rule policy of
+    policies.py): neither evaluate them nor read their caches (by default they are played on the same test seeds
+    for the scenarios and CAV counts of the evaluated runs, cached under --results/reference, and printed beside
+    every run and in the tables). Faster, but the tables, runs.md and the plots then have no reference rows, no
+    best-constant floor, no † verdicts and no constant twins, and --channel-sweep no floor; --method still
+    evaluates its policy"""
     mixed_learners: bool = False
-    """allow one table cell to hold runs trained with different learner settings (a comparison of settings,
-    as results/candidates: read its runs.csv, not the cell tables); default: refuse such a set of runs"""
+    """allow one table cell to hold runs trained with different learner settings (a folder that compares
+    settings run by run: read its runs.csv, not the cell tables); default: refuse such a set of runs"""
     method: Optional[str] = None
     """evaluate one reference policy only (constant:<ACTION> | random | rule) on --scenario and
     print its metrics, instead of the runs"""
@@ -138,7 +140,7 @@ class Args:
     """evaluate the selected runs over --sweep-losses x --sweep-delays (No-Comm runs once, as a reference) and write
     fig_channel_robustness.{png,csv,md}; the tables are not rewritten"""
     sweep_losses: str = SWEEP_LOSSES
-    """--channel-sweep: comma-separated packet losses p (issue 14's grid, plus 1 = nothing received)"""
+    """--channel-sweep: comma-separated packet losses p (1 = nothing received)"""
     sweep_delays: str = SWEEP_DELAYS
     """--channel-sweep: comma-separated delays d (steps)"""
 
@@ -307,7 +309,7 @@ def check_one_learner_per_cell(runs: list[dict], allow: bool = False) -> None:
     training channel) would average runs trained with different learner settings (TRAINING_FIELDS,
     the optimizer and --table-v, e.g. a -lrlinear run beside constant-lr ones): run_key does not
     separate them, so the cell's mean would silently mix two experiments. Each setting belongs in
-    its own --runs folder (as results/lr_linear), or is picked out with --only. allow
+    its own --runs folder (one folder per learner setting), or is picked out with --only. allow
     (--mixed-learners): print the mix instead, for a folder that compares settings run by run."""
     cells: dict = {}
     for run in runs:
@@ -844,7 +846,7 @@ def bootstrap_coverage(seed_sd: float, trials: int = 400, rate: float = 0.7, see
                        reps: int = 2000, seed: int = 1) -> float:
     """How often stratified_bootstrap_ci's 95% interval holds the true mean rate, simulated: each trial
     draws `seeds` true rates ~ N(rate, seed_sd) (clipped to [0, 1]) and `episodes` Bernoulli test
-    episodes for each. The README quotes seed_sd 0, 0.08, 0.15:
+    episodes for each. docs/results.md quotes seed_sd 0, 0.08, 0.15:
         python -c "import evaluate; print([evaluate.bootstrap_coverage(s) for s in (0, 0.08, 0.15)])"
     """
     rng = np.random.default_rng(seed)
@@ -1705,7 +1707,7 @@ def render_gif(run: dict, args: Args) -> str:
 
 
 # ----------------------------------------------------------------------------------------------
-# 6. V2V channel robustness (channel.py; issue 14): arrival and collision vs packet loss and delay
+# 6. V2V channel robustness (channel.py; docs/channel.md): arrival and collision vs packet loss and delay
 # ----------------------------------------------------------------------------------------------
 SWEEP_FIELDS = ["run", "method", "train_channel", "channel_model", "channel_loss", "channel_delay", "episodes",
                 "arrival_rate", "arrival_low95", "arrival_high95", "collision_rate", "team_return",

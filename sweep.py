@@ -10,10 +10,10 @@
     python sweep.py table1 table3                # several tables, in this order (shared runs once)
     python sweep.py coordination --seeds 0 --episodes 30000 --out runs/coordination   # docs/coordination.md
 
-Each run is one `python train.py ...` process, the exact command the README gives for that table,
+Each run is one `python train.py ...` process, the exact command docs/reproducing.md gives for that table,
 with `--learner-threads 1` (one core per run). A run whose folder already holds a checkpoint is
 continued with `--resume` (exact, see train.py) up to the budget, and a run that has reached it is
-skipped, so a sweep that was stopped (a session's end, a Ctrl-C, a crash) is finished by running
+skipped, so a sweep that was stopped (a killed job, a Ctrl-C, a crash) is finished by running
 the same command again. Runs shared between tables are one run folder (Table I's intersection
 IntNet and IC3Net runs are Table II's 4-CAV cells, the IntNet one also Table III's "Scheduler" row;
 Table I's merge IntNet run is Fig. 8's H = 2). `--train-flags` become part of every run's flags,
@@ -101,7 +101,7 @@ class Run:
 
 
 def table_runs(table: str, seeds) -> list[Run]:
-    """The runs of one table, as the README's "Reproducing the paper's tables" lists them."""
+    """The runs of one table, as docs/reproducing.md lists them."""
     runs = []
     for s in seeds:
         seed = ("--seed", str(s))

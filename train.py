@@ -18,13 +18,13 @@ A actions, R communication rounds.
 Implementation details (paper Table V and IC3Net/MAGIC, whose trainer IntNet builds on):
   1. one update = whole episodes from each of `streams` envs until each has >= batch_size env
      steps, as IC3Net's and MAGIC's trainers collect batch_size steps in each of their nprocesses
-     workers and sum the gradients (README "Batch"); 25 by default, Table V's 200 with --table-v;
+     workers and sum the gradients (docs/learners.md, "Batch"); 25 by default, Table V's 200 with --table-v;
                                                                                  collect_rollout
   2. Monte-Carlo returns R_t = r_t + gamma R_{t+1}, gamma = 0.9, cut at every episode's end
      (a stream plays its episodes back to back);          episode_returns / credited_returns
   3. A2C, Eq. (7): advantage R - V (V detached), value loss weighted by value_coeff = 0.01,
      summed over agent-steps and divided by the number of env steps (MAGIC); by default (not in
-     the paper, README "What a learner needs") the advantage is standardised per update and an
+     the paper, docs/learners.md) the advantage is standardised per update and an
      entropy bonus of 0.05 is added; --table-v = Eq. (7) as written;    actor_critic_loss
   4. the observation predictor f_obs is trained at the same time on the same transitions
      (Eq. 6), masked to agents that act at t and have a real observation at t+1; compute_losses
@@ -114,7 +114,7 @@ class Args:
     """switch the learned scheduler off: fully connected within comm range (Table III)"""
     env_version: str = "v2"
     """scenario definition of env.py: v2 (highway-env's rewards, arrival that pays, a solvable
-    intersection) | v1 (session 1's raw reward; how the runs committed before v2 were trained)"""
+    intersection) | v1 (the first definition: the raw reward, kept so that runs trained with it can be re-evaluated)"""
     n_agents: Optional[int] = None
     """number of CAVs (default: the scenario's, Table IV; Table II uses 2..10 in the intersection)"""
     out: str = "runs"
@@ -148,8 +148,8 @@ class Args:
     the agent's own for IC3Net and MAGIC) | team | individual (a diagnostic, not in the paper; run name
     suffix -rteam / -rindividual)"""
     table_v: bool = False
-    """train with the paper's Table V settings instead of this project's defaults (README "What a learner
-    needs"): --lr 1e-4 --batch-size 200 --no-advantage-norm --entropy-coeff 0; flags given explicitly still win"""
+    """train with the paper's Table V settings instead of this project's defaults (docs/learners.md):
+    --lr 1e-4 --batch-size 200 --no-advantage-norm --entropy-coeff 0; flags given explicitly still win"""
     algo: str = "a2c"
     """update rule: a2c (Eq. 7: one gradient step per rollout, the paper's) | ppo (PPO's clipped surrogate,
     --ppo-epochs passes over each rollout in --ppo-minibatches slices of streams; learner.py, not in the
@@ -192,7 +192,7 @@ class Args:
     debug_nan_at_update: int = -1
     """test hook: make the loss NaN at this update (1-based) to exercise the NaN guard (-1 = off)"""
     channel_loss: float = 0.0
-    """V2V channel (channel.py, README "V2V channel"): probability p in [0, 1] that a link's packet is lost at a
+    """V2V channel (channel.py, docs/channel.md): probability p in [0, 1] that a link's packet is lost at a
     step; 0 = the paper's lossless links. A run trained with a channel gets a -p<p>[-d<d>][-ge<L>] name suffix"""
     channel_delay: int = 0
     """V2V channel: every delivered message is this many steps old (>= 0; nothing arrives before step d)"""
@@ -364,10 +364,10 @@ def make_env(scenario: str, n_cavs=None, render_mode=None, version="v2", backend
 TABLE_V_SETTINGS = dict(lr=1e-4, batch_size=200, advantage_norm=False, entropy_coeff=0.0)
 """What --table-v restores: Table V's learning rate and batch size (per stream, as IC3Net/MAGIC's
 per-process batch_size), Eq. (7)'s raw advantage and no entropy bonus (IC3Net/MAGIC's defaults).
-This project's defaults differ in exactly these four fields (issue 10, README "What a learner needs")."""
+This project's defaults differ in exactly these four fields (docs/learners.md)."""
 
 LEGACY_FIELDS = ("workers",)
-"""Args fields of runs trained before the lockstep trainer (issue 9): rollout worker processes."""
+"""Args fields of runs trained by the multi-process trainer (a `workers` field): rollout worker processes."""
 
 
 def saved_args(config: dict) -> Args:
@@ -377,7 +377,7 @@ def saved_args(config: dict) -> Args:
     batch_size steps in total per update."""
     config = dict(config)
     # Fields added after a run was saved take the value that run was trained with, not today's default.
-    config.setdefault("advantage_norm", False)  # runs before issue 10: Eq. (7)'s raw advantage
+    config.setdefault("advantage_norm", False)  # runs saved without the field: Eq. (7)'s raw advantage
     if "workers" in config:
         config.setdefault("backend", "highway-env")
         config.setdefault("streams", max(int(config["workers"] or 1), 1))
@@ -529,7 +529,7 @@ def credited_returns(rewards, active, running, tail_steps, tail_reward, gamma: f
     credit="episode" (v2): the return runs to the end of the *episode*, not to the agent's own
     arrival, so it includes what the agent (or the team) earns after the agent has arrived, plus
     the discounted value of the skipped steps; arriving sooner is then never worse than later.
-    credit="own" (v1, session 1's trainer): the return stops at the agent's own last step.
+    credit="own" (v1's trainer): the return stops at the agent's own last step.
     """
     import intnet
 
@@ -845,7 +845,7 @@ def discounted_team_return(episode: dict, gamma: float) -> float:
 
 
 def throughput(progress_csv: str, skip_updates: int = 1) -> dict:
-    """Training throughput of a run from its progress.csv (for bench.py and the README).
+    """Training throughput of a run from its progress.csv (for bench.py and docs/benchmarks.md).
 
     Skips the first `skip_updates` updates (they include start-up and numba's first compilation).
     env_steps_per_s: env steps / wall time (collection, learning, logging, checkpoints all in);

@@ -691,7 +691,7 @@ def _check_lidar(answer, reference) -> int:
 class Experiment:
     commands: list
     ranges: dict
-    """metric -> (low, high) over this project's own runs of the commands (see the README)"""
+    """metric -> (low, high) over this project's own runs of the commands (see exercises/README.md)"""
     note: str
 
 

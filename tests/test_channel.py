@@ -1,4 +1,4 @@
-"""Tests of channel.py, the V2V channel between the graphs and the readers of messages (issue 14):
+"""Tests of channel.py, the V2V channel between the graphs and the readers of messages:
 off it changes nothing, p = 1 delivers nothing, a delay d delivers exactly the message of d steps
 before, the Gilbert-Elliott chain has the loss rate and burst length it is given, bytes are counted
 as documented, bad settings are clear errors, and old runs load as "no channel"."""

@@ -269,7 +269,7 @@ def test_destinations_drawn_from_seed_and_never_the_entry():
 
 
 def test_v1_reward_components_and_team_reward():
-    """v1 (session 1's raw weighted sum) on a real merge step with a slow CAV on the merge lane (merge
+    """v1 (the first definition's raw weighted sum) on a real merge step with a slow CAV on the merge lane (merge
     term paid by everyone) and one below the speed range (speed term clipped to 0); v2: tests/test_rewards.py."""
     env = make_env("merge", version="v1")
     env.reset(seed=2)

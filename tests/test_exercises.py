@@ -142,7 +142,7 @@ def test_a_student_answer_from_the_docstring_passes():
 
 
 def test_command_line_exit_codes(capsys):
-    """The README's first step: the stub of exercise 1 fails (exit 1), the project's code passes (exit 0)."""
+    """exercises/README.md's first step: the stub of exercise 1 fails (exit 1), the project's code passes (exit 0)."""
     stub = subprocess.run([sys.executable, "-m", "exercises.check", "1"], cwd=ROOT, capture_output=True, text=True,
                           timeout=120)
     assert stub.returncode == 1 and "NOT DONE" in stub.stdout

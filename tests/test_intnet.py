@@ -375,7 +375,7 @@ def test_agent_outside_the_graph_has_no_effect(case):
 
     "not_scheduled" pins the schedulers' decisions with saturated Gumbel noise (the scheduler reads h_j to
     decide, so the decision itself depends on j). With ordinary noise the straight-through estimator sends a
-    small nonzero gradient from an unscheduled in-range sender through the decision (README, Baselines); its
+    small nonzero gradient from an unscheduled in-range sender through the decision (docs/baselines.md); its
     message still never arrives. Out-of-range and inactive agents have no influence with any noise.
     """
     torch.manual_seed(0)

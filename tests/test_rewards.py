@@ -156,7 +156,7 @@ def test_arriving_sooner_never_lowers_the_return(team, driving_reward):
     assert max(crashes) < min(returns)
 
 
-def test_session_1_credit_made_arriving_late_pay():
+def test_own_credit_made_arriving_late_pay():
     """The bug this fixes: with returns stopping at the agent's own arrival (v1's trainer), an
     agent that arrives later collects more."""
     returns = [return_at_start(*two_cav_episode(k, 0.9), "own", False) for k in range(1, T_MAX)]

@@ -334,7 +334,7 @@ def test_streams_play_whole_episodes_until_their_quota():
 
 
 # ---------------------------------------------------------------------------------------------
-# Issue 10: this project's learner defaults, the paper's Table V one flag away.
+# This project's learner defaults (docs/learners.md), the paper's Table V one flag away.
 # ---------------------------------------------------------------------------------------------
 def test_table_v_flag_restores_the_papers_settings_and_explicit_flags_win():
     args, _ = train.parse_args([])
