@@ -14,7 +14,8 @@ What it does, top to bottom:
      each built from whatever runs exist and listing the cells that have none:
        table1_arrival.{md,csv}    Table I: arrival % per method and scenario
        table2_scalability.{md,csv} Table II: collision % of IntNet and IC3Net, 2..10 CAVs
-       table3_scheduler.{md,csv}  Table III: graph density and success, with/without scheduler
+       table3_scheduler.{md,csv}  Table III: graph density and success, with/without scheduler (+ one row
+                                  per price on links, --comm-cost, not in the paper)
        fig8_horizon.{md,csv}      Fig. 8: success vs prediction horizon H (lane merging)
        paper_comparison.{md,csv}  every cell beside the paper's number, and the paper's claims checked
        runs.{csv,md}              every evaluated run with its metrics, training settings and budget
@@ -22,7 +23,8 @@ What it does, top to bottom:
      runs trained on the paper's lossless links. --channel-loss/--channel-delay evaluate every run
      under a channel instead (cached per channel) into runs_ch-<channel>.csv, tables untouched;
   4. plots (PNG): fig4_team_reward, fig5_success (learning curves, mean +/- std over seeds),
-     fig6b_collision_vs_cavs, fig7_comm_heatmaps, fig8_horizon;
+     fig6b_collision_vs_cavs, fig7_comm_heatmaps, fig8_horizon; fig_bandwidth (+ .csv: success vs graph
+     density, No-Comm, IntNet at each price on links, IntNet without a scheduler);
   5. --render: a GIF of one evaluation episode per selected run, communication links drawn;
   6. --channel-sweep: every selected run over a grid of packet loss p x delay d (channel.py), on
      the same test seeds, without retraining -> fig_channel_robustness.{png,csv,md}.
@@ -301,7 +303,8 @@ def run_key(run: dict) -> dict:
     a, n = run["config"]["args"], run["config"]["n_agents"]
     return {"scenario": a["scenario"], "method": a["method"], "seed": a["seed"], "n_agents": n,
             "horizon": a["horizon"], "scheduler": not a["no_scheduler"], "env_version": a.get("env_version", "v1"),
-            "train_channel": train.trained_channel(a)}
+            "train_channel": train.trained_channel(a),
+            "comm_cost": float(a.get("comm_cost", 0.0))}  # a price on links (--comm-cost): not a paper cell unless 0
 
 
 def check_one_learner_per_cell(runs: list[dict], allow: bool = False) -> None:
@@ -521,7 +524,7 @@ def evaluate_run(run: dict, args: Args, channel: Optional[dict] = None) -> dict:
         with open(cache) as fh:
             cached = json.load(fh)
         if cache_matches(cached, digest):
-            return cached
+            return {**cached, **run_key(run)}  # the settings as run_key reads them today (a cache may predate a field)
     method, spec, cfg, state, trained = load_run(run)
     spec = {**spec, "backend": args.backend}
     cfg = {**cfg, **channel}  # older checkpoints have no channel fields: IntNetConfig's defaults are "no channel"
@@ -872,8 +875,23 @@ def stat_text(stat: dict, digits: int = 1) -> str:
     return cell_text(stat["mean"], stat["std"], stat["n_seeds"], digits, (stat["ci95_low"], stat["ci95_high"]))
 
 
-def select(results: list[dict], **want) -> list[dict]:
-    return [r for r in results if all(r[k] == v for k, v in want.items())]
+ANY = object()
+"""select(..., comm_cost=ANY): runs at every price on links."""
+
+
+def select(results: list[dict], comm_cost=0.0, **want) -> list[dict]:
+    """The results whose settings equal `want`. Runs trained with a price on links (--comm-cost) are not the
+    paper's: by default only unpriced runs (comm_cost 0) are selected; comm_cost=LAMBDA picks one price,
+    comm_cost=ANY every price. A result without the field (an older cache) is unpriced."""
+    return [r for r in results if all(r[k] == v for k, v in want.items())
+            and (comm_cost is ANY or r.get("comm_cost", 0.0) == comm_cost)]
+
+
+def link_prices(results: list[dict]) -> list[float]:
+    """The prices on links (--comm-cost > 0) of the IntNet intersection runs with a scheduler, ascending."""
+    return sorted({r.get("comm_cost", 0.0) for r in select(results, comm_cost=ANY, scenario="intersection",
+                                                             method="intnet", n_agents=default_n("intersection"),
+                                                             horizon=2, scheduler=True)} - {0.0})
 
 
 def main_config(results: list[dict], scenario: str) -> list[dict]:
@@ -1140,16 +1158,19 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
                             REFERENCE_NOTE + "; their cells read collision % (arrival %)"]))
 
     # Table III: IntNet in the intersection with and without the scheduler.
+    # Priced runs (--comm-cost, not in the paper) get one row each below the paper's two.
     rows, csv_rows, missing, used = [], [], [], []
-    for label, sched in (("No Scheduler", False), ("Scheduler", True)):
-        runs = select(results, scenario="intersection", method="intnet", n_agents=default_n("intersection"),
-                      horizon=2, scheduler=sched)
+    cell = dict(scenario="intersection", method="intnet", n_agents=default_n("intersection"), horizon=2)
+    settings = [("No Scheduler", False, 0.0), ("Scheduler", True, 0.0)]
+    settings += [(f"Scheduler, price {cost:g}", True, cost) for cost in link_prices(results)]
+    for label, sched, cost in settings:
+        runs = select(results, **cell, scheduler=sched, comm_cost=cost)
         used += runs
         columns = (("graph_density", 2), ("payload_bytes", 0), ("fleet_bytes_per_step", 0), ("arrival_rate", 1))
-        stats = [stat_row({"setting": label}, runs, metric) for metric, _ in columns]
+        stats = [stat_row({"setting": label, "comm_cost": cost}, runs, metric) for metric, _ in columns]
         rows.append([label] + [stat_text(stat, digits) for stat, (_, digits) in zip(stats, columns)])
         csv_rows += stats
-        if not runs:
+        if not runs and not cost:
             missing.append(label)
     refs = references.get(("intersection", default_n("intersection")), {})  # floor and ceiling, same test seeds
     for name in floor_and_ceiling(refs):
@@ -1164,7 +1185,10 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
                             "steps' rounds included (float32, channel.py); fleet bytes / step: one packet per directed "
                             "link of the learned graph, summed over rounds, mean over steps and episodes",
                             budget_note(used), "missing runs: " + (", ".join(missing) or "none"),
-                            REFERENCE_NOTE + "; here the intersection's best constant action (by arrival) and the rule"]))
+                            REFERENCE_NOTE + "; here the intersection's best constant action (by arrival) and the rule"]
+                           + (["price: train.py --comm-cost LAMBDA (not in the paper), LAMBDA x graph density of the "
+                               "learned graphs added to the loss (intnet.communication_price); the paper's rows are "
+                               "unpriced; success against density: fig_bandwidth.png"] if len(settings) > 2 else [])))
 
     # Fig. 8: success vs horizon H (IntNet, lane merging).
     rows, csv_rows, missing, used = [], [], [], []
@@ -1193,8 +1217,8 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
         twin = constant_twin(r, references.get((r["scenario"], r.get("n_agents")), {}) if same_env else {})
         r["constant_twin"], r["constant_twin_episodes"] = (twin[0], twin[1]) if twin else (None, None)
     with open(os.path.join(args.results, "runs.csv"), "w", newline="") as fh:
-        fields = ["run", "env_version", "scenario", "method", "seed", "n_agents", "horizon", "scheduler", "train_channel",
-                  "eval_channel", "trained_episodes", "mode", "episodes", "eval_seeds", "arrival_rate", "collision_rate",
+        fields = ["run", "env_version", "scenario", "method", "seed", "n_agents", "horizon", "scheduler", "comm_cost",
+                  "train_channel", "eval_channel", "trained_episodes", "mode", "episodes", "eval_seeds", "arrival_rate", "collision_rate",
                   "team_return", "discounted_team_return", "graph_density", "payload_bytes", "fleet_bytes_per_step",
                   "delivered_fraction", "links_outside_range", "entropy", "explained_variance", *train.ACTION_SHARE_FIELDS,
                   *TRAINING_FIELDS, "updates", "late_train_arrival", "arrival_onset", "constant_twin", "constant_twin_episodes"]
@@ -1509,7 +1533,8 @@ def plot_learning_curves(runs: list[dict], args: Args, references: Optional[dict
         for ax, sc in zip(axes, SCENARIO_LABEL):
             for method in METHOD_ORDER:
                 group = [r for r in runs if run_key(r)["scenario"] == sc and run_key(r)["method"] == method
-                         and run_key(r)["n_agents"] == default_n(sc) and run_key(r)["horizon"] == 2 and run_key(r)["scheduler"]]
+                         and run_key(r)["n_agents"] == default_n(sc) and run_key(r)["horizon"] == 2 and run_key(r)["scheduler"]
+                         and run_key(r)["comm_cost"] == 0]
                 curves = [p for p in (read_progress(r) for r in group) if p is not None]
                 if not curves:
                     continue
@@ -1536,6 +1561,66 @@ def plot_learning_curves(runs: list[dict], args: Args, references: Optional[dict
         plt.close(fig)
         written.append(path)
     return written
+
+
+def bandwidth_points(results: list[dict]) -> list[dict]:
+    """The points of fig_bandwidth: success against graph density at the intersection (IntNet, 4 CAVs, H = 2),
+    one per setting, mean ± std over seeds: No-Comm (density 0 by construction: no graph), IntNet at each
+    price on links (--comm-cost; 0 = the paper's scheduler) and IntNet without a scheduler (every link in
+    range: density 1). Settings without runs are left out."""
+    cell = dict(scenario="intersection", n_agents=default_n("intersection"), horizon=2)
+    settings = [("No-Comm", select(results, **cell, method="nocomm", scheduler=True), 0.0)]
+    settings += [(f"IntNet, price {cost:g}", select(results, **cell, method="intnet", scheduler=True, comm_cost=cost), cost)
+                 for cost in [0.0] + link_prices(results)]
+    settings += [("IntNet, no scheduler", select(results, **cell, method="intnet", scheduler=False), 0.0)]
+    points = []
+    for label, runs, cost in settings:
+        if not runs:
+            continue
+        densities = [0.0] * len(runs) if label == "No-Comm" else [r.get("graph_density") for r in runs]
+        (d_mean, d_std, _), (a_mean, a_std, n) = aggregate(densities), aggregate([r["arrival_rate"] for r in runs])
+        points.append({"setting": label, "comm_cost": cost, "n_seeds": n, "density_mean": d_mean, "density_std": d_std,
+                       "arrival_mean": a_mean, "arrival_std": a_std,
+                       "collision_mean": aggregate([r["collision_rate"] for r in runs])[0],
+                       "seeds": " ".join(str(r["seed"]) for r in runs),
+                       "densities": " ".join(f"{d:.2f}" for d in densities if d is not None),
+                       "arrivals": " ".join(f"{r['arrival_rate']:.1f}" for r in runs)})
+    return points
+
+
+def plot_bandwidth(results: list[dict], args: Args, references: Optional[dict] = None) -> list[str]:
+    """fig_bandwidth.{png,csv}: the price of bandwidth as a curve, success vs graph density (bandwidth_points),
+    error bars = std over seeds in both axes, beside the intersection's best constant action and the rule.
+    Drawn when the results hold at least one IntNet intersection run."""
+    points = bandwidth_points(results)
+    if not any(p["setting"].startswith("IntNet") for p in points):
+        return []
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    stem = os.path.join(args.results, "fig_bandwidth")
+    with open(stem + ".csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, list(points[0]))
+        writer.writeheader()
+        writer.writerows(points)
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    for p in points:
+        ax.errorbar(p["density_mean"], p["arrival_mean"], xerr=np.nan_to_num(p["density_std"]),
+                    yerr=np.nan_to_num(p["arrival_std"]), marker="o", capsize=3, linestyle="none",
+                    label=f"{p['setting']} (n={p['n_seeds']})")
+    draw_references(ax, (references or {}).get(("intersection", default_n("intersection")), {}), "arrival_rate")
+    ax.set_xlim(-0.05, 1.05)
+    ax.set_xlabel("graph density (links used / links in range)")
+    ax.set_ylabel("test success rate (%)")
+    ax.set_title("Success vs bandwidth (IntNet, intersection)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2)
+    fig.tight_layout()
+    fig.savefig(stem + ".png", dpi=110)
+    plt.close(fig)
+    return [stem + ".png", stem + ".csv"]
 
 
 def plot_bars(results: list[dict], args: Args, references: Optional[dict] = None) -> list[str]:
@@ -1944,9 +2029,11 @@ def evaluate_main(args: Args) -> int:
             print(run_line(result, references.get(key, {}) if result.get("env_version") == args.env_version else {}))
         results = of_version(results, args.env_version)
         written += plot_bars(results, args, references)
+        written += plot_bandwidth(results, args, references)
         fig7_runs = [r for r in version_runs if os.path.exists(r["checkpoint"]) and run_key(r)["scenario"] == "intersection"
                      and run_key(r)["method"] == "intnet" and run_key(r)["n_agents"] == default_n("intersection")]
-        fig7_runs.sort(key=lambda r: (not run_key(r)["scheduler"], run_key(r)["horizon"] != 2, run_key(r)["seed"]))
+        fig7_runs.sort(key=lambda r: (not run_key(r)["scheduler"], run_key(r)["comm_cost"] != 0, run_key(r)["horizon"] != 2,
+                                      run_key(r)["seed"]))
         if fig7_runs:
             path = plot_comm_heatmaps(fig7_runs[0], args)
             written += [path] if path else []

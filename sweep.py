@@ -64,7 +64,9 @@ TABLE2_CAVS = (2, 4, 6, 8, 10)
 FIG8_HORIZONS = (1, 2, 3, 4, 5, 6)
 PAPER_EPISODES = 100_000  # §IV: IntNet reaches high success by 100k episodes (the baselines need about 200k)
 TABLES = ("table1", "table2", "table3", "fig8")
-EXPERIMENTS = ("coordination",)  # not a table of the paper: docs/coordination.md
+EXPERIMENTS = ("coordination", "bandwidth")  # not tables of the paper: docs/coordination.md, docs/bandwidth.md
+BANDWIDTH_PRICES = (1e-4, 3e-4, 1e-3, 3e-3)
+"""--comm-cost values of the bandwidth sweep (docs/bandwidth.md); 0, the paper's scheduler, is Table III's run"""
 PPO = ("--algo", "ppo", "--gae-lambda", "0.95", "--optimizer", "adam", "--lr", "3e-4", "--batch-size", "50",
        "--ppo-minibatches", "2", "--entropy-coeff", "0.01", "--value-coeff", "0.5", "--max-grad-norm", "0.5")
 COORDINATION = {
@@ -116,6 +118,11 @@ def table_runs(table: str, seeds) -> list[Run]:
             runs += [Run(("--scenario", "intersection", "--method", "nocomm") + flags + seed
                          + ("--run-name", f"intersection__nocomm-{name}__{s}"))
                      for name, flags in COORDINATION.items()]
+        elif table == "bandwidth":  # success vs density: No-Comm (0), IntNet at each price, no scheduler (1)
+            base = ("--scenario", "intersection", "--method")
+            runs += [Run(base + ("nocomm",) + seed), Run(base + ("intnet",) + seed),
+                     Run(base + ("intnet", "--no-scheduler") + seed)]
+            runs += [Run(base + ("intnet", "--comm-cost", f"{cost:g}") + seed) for cost in BANDWIDTH_PRICES]
         elif table == "fig8":
             runs += [Run(("--scenario", "merge", "--method", "intnet") + (() if h == 2 else ("--horizon", str(h))) + seed)
                      for h in FIG8_HORIZONS]
@@ -316,7 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("table", nargs="+", choices=TABLES + EXPERIMENTS + ("all",),
                         help="which tables' runs, in this order (all = every table's; a run shared by two is run once); "
-                             "coordination: the learner candidates of docs/coordination.md, not a table of the paper")
+                             "not tables of the paper: coordination, the learner candidates of docs/coordination.md; "
+                             "bandwidth, IntNet at each price on links of BANDWIDTH_PRICES with its end points "
+                             "(docs/bandwidth.md)")
     parser.add_argument("--seeds", default="0,1,2", help="comma-separated run seeds (the paper: three) (default: 0,1,2)")
     parser.add_argument("--episodes", type=int, default=PAPER_EPISODES,
                         help=f"training budget of every run, in episodes (default: the paper's {PAPER_EPISODES:,})")

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -568,3 +569,44 @@ def test_a_partial_table1_already_refutes_merge_hardest_when_merge_beats_a_measu
     easy_merge = [{**r, "arrival_rate": 85.0} if (r["scenario"], r["method"], r["n_agents"]) == ("merge", "ic3net", 3)
                   else r for r in results]
     assert claim_verdicts(easy_merge, tmp_path)[1] == "**not supported** (provisional: some cells missing)"
+
+
+def priced(result, cost):
+    """A fake result of a run trained with --comm-cost cost (run_key's comm_cost)."""
+    return {**result, "run": result["run"].replace("intnet", f"intnet-cc{cost:g}"), "comm_cost": cost}
+
+
+def test_a_price_on_links_keeps_its_runs_out_of_the_papers_cells_and_gives_them_their_own_row(tmp_path):
+    """A run trained with --comm-cost is not the paper's scheduler: it must not enter Table I's IntNet cell or
+    Table III's Scheduler row (run_key separates it); Table III gives each price a row of its own, sorted."""
+    results = [fake_result("intersection", "intnet", s, 70.0, density=1.0) for s in (0, 1)]
+    results += [priced(fake_result("intersection", "intnet", s, a, density=d), 1e-3)
+                for s, a, d in ((0, 40.0, 0.2), (1, 50.0, 0.4))]
+    results += [priced(fake_result("intersection", "intnet", 0, 60.0, density=0.8), 1e-4)]
+    evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)))
+    table3 = (tmp_path / "table3_scheduler.md").read_text()
+    assert "| Scheduler | 1.00 ± 0.00 " in table3  # the two unpriced runs only
+    rows = [line for line in table3.splitlines() if line.startswith("| Scheduler, price")]
+    assert [r.split(" | ")[0] for r in rows] == ["| Scheduler, price 0.0001", "| Scheduler, price 0.001"]
+    assert "| 0.30 ± 0.14 " in rows[1] and "45.0 ± 7.1" in rows[1]
+    with open(tmp_path / "table1_arrival.csv") as fh:
+        cell = next(r for r in csv.DictReader(fh) if r["method"] == "intnet" and r["scenario"] == "intersection")
+    assert float(cell["mean"]) == 70.0 and cell["n_seeds"] == "2"
+
+
+def test_the_bandwidth_curve_runs_from_no_comm_at_density_0_to_no_scheduler_at_1(tmp_path):
+    results = [fake_result("intersection", "nocomm", 0, 50.0, density=float("nan")),
+               fake_result("intersection", "intnet", 0, 70.0, density=0.9),
+               fake_result("intersection", "intnet", 0, 68.0, scheduler=False, density=1.0),
+               priced(fake_result("intersection", "intnet", 0, 40.0, density=0.1), 3e-3),
+               priced(fake_result("intersection", "intnet", 1, 60.0, density=0.5), 3e-3),
+               fake_result("merge", "intnet", 0, 90.0, density=0.3)]  # another scenario: not a point
+    points = evaluate.bandwidth_points(results)
+    assert [p["setting"] for p in points] == ["No-Comm", "IntNet, price 0", "IntNet, price 0.003", "IntNet, no scheduler"]
+    assert [p["density_mean"] for p in points] == [0.0, 0.9, pytest.approx(0.3), 1.0]
+    assert points[2]["arrival_mean"] == 50.0 and points[2]["n_seeds"] == 2 and points[2]["seeds"] == "0 1"
+    written = evaluate.plot_bandwidth(results, evaluate.Args(results=str(tmp_path)))
+    assert [os.path.basename(w) for w in written] == ["fig_bandwidth.png", "fig_bandwidth.csv"]
+    with open(tmp_path / "fig_bandwidth.csv") as fh:
+        assert [r["setting"] for r in csv.DictReader(fh)] == [p["setting"] for p in points]
+    assert evaluate.plot_bandwidth(results[:1], evaluate.Args(results=str(tmp_path / "none"))) == []  # no IntNet run

@@ -215,3 +215,9 @@ def test_collect_finds_a_command_that_follows_a_killed_runs_progress_bar(tmp_pat
     assert (dest / run.name / "commands.txt").read_text().splitlines() == [
         "python train.py --scenario intersection --method nocomm --seed 0 --episodes 10",
         f"python train.py --resume {out / run.name} --episodes 10 --compile"]
+
+
+def test_the_bandwidth_sweep_spans_no_comm_every_price_and_no_scheduler():
+    assert names("bandwidth") == (["intersection__nocomm__0", "intersection__intnet__0", "intersection__intnet-nosched__0"]
+                                  + [f"intersection__intnet-cc{c:g}__0" for c in sweep.BANDWIDTH_PRICES])
+    assert all(0 < c < 1 for c in sweep.BANDWIDTH_PRICES) and list(sweep.BANDWIDTH_PRICES) == sorted(sweep.BANDWIDTH_PRICES)
