@@ -162,6 +162,33 @@ def command(run: Run, out: str, episodes: int, compile: bool = False) -> tuple[l
 COLLECTED = ("config.json", "progress.csv", "checkpoint.pt")
 
 
+def slim_run(run_dir: str) -> str:
+    """Replace a run folder's checkpoint.pt by its policy-only form (train.policy_checkpoint: no optimiser or
+    RNG state, about half the bytes) and re-key the cached evaluations that were computed from the full
+    checkpoint (an evaluation reads only the weights, config and counters, which are unchanged) to the new
+    file's digest, so nothing is evaluated again. -> what it did, as one line."""
+    import evaluate
+    import train
+
+    path = os.path.join(run_dir, "checkpoint.pt")
+    ckpt = train.load_checkpoint(path)
+    if ckpt.get("policy_only"):
+        return "already policy-only"
+    before, old_digest = os.path.getsize(path), evaluate.checkpoint_digest(path)
+    caches = {}
+    for name in sorted(n for n in os.listdir(run_dir) if fnmatch.fnmatch(n, "eval_*.json")):
+        with open(os.path.join(run_dir, name)) as fh:
+            cached = json.load(fh)
+        if evaluate.cache_matches(cached, old_digest):
+            caches[name] = cached
+    train.save_checkpoint(path, train.policy_checkpoint(ckpt))
+    new_digest = evaluate.checkpoint_digest(path)
+    for name, cached in caches.items():
+        evaluate.write_json(os.path.join(run_dir, name), {**cached, "checkpoint_sha256": new_digest})
+    return (f"checkpoint {before / 1e6:.2f} -> {os.path.getsize(path) / 1e6:.2f} MB, "
+            f"{len(caches)} cached evaluation(s) re-keyed")
+
+
 def collect(run: Run, out: str, dest: str, episodes: int) -> str:
     """Copy a finished run's small files from out/<run> to dest/<run> (what it did, as one line).
     commands.txt gets the "$ train.py ..." lines of the sweep's log, the exact commands that trained it."""
@@ -321,7 +348,7 @@ def run_all(todo: list[tuple[str, list[str], str]], use_ray: bool, address, cpus
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("table", nargs="+", choices=TABLES + EXPERIMENTS + ("all",),
+    parser.add_argument("table", nargs="*", choices=TABLES + EXPERIMENTS + ("all",),
                         help="which tables' runs, in this order (all = every table's; a run shared by two is run once); "
                              "not tables of the paper: coordination, the learner candidates of docs/coordination.md; "
                              "bandwidth, IntNet at each price on links of BANDWIDTH_PRICES with its end points "
@@ -342,6 +369,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--collect", default=None, metavar="DIR",
                         help="run nothing: copy each finished run's config.json, progress.csv, checkpoint.pt and "
                              "commands.txt into DIR/<run> (e.g. results/runs, the folders this repository commits)")
+    parser.add_argument("--slim", default=None, metavar="DIR",
+                        help="run nothing, name no table: make every run folder under DIR (those matching --only) "
+                             "policy-only (checkpoint.pt without optimiser or RNG state, half the bytes; cached "
+                             "evaluations re-keyed), as the committed runs are kept; such a run evaluates but no "
+                             "longer resumes")
     parser.add_argument("--compile", action="store_true",
                         help="pass --compile (torch.compile of the model) to every train.py command, starts and "
                              "resumes: faster IntNet runs after a compile of a minute or two per process; not part "
@@ -365,6 +397,20 @@ def main(argv=None) -> int:
         parser.error(f"--episodes must be a positive integer, got {args.episodes}")
     if args.cpus_per_run <= 0:
         parser.error(f"--cpus-per-run must be positive, got {args.cpus_per_run}")
+    if args.slim:
+        if args.table:
+            parser.error("--slim DIR names no table: it slims the run folders already under DIR")
+        folders = sorted(n for n in os.listdir(args.slim) if os.path.exists(os.path.join(args.slim, n, "checkpoint.pt")))
+        globs = [g.strip() for g in args.only.split(",") if g.strip()]
+        folders = [n for n in folders if not globs or any(fnmatch.fnmatchcase(n, g) for g in globs)]
+        if not folders:
+            parser.error(f"--slim {args.slim}: no run folder (with a checkpoint.pt) there"
+                         + (f" matches --only {args.only!r}" if globs else ""))
+        for name in folders:
+            print(f"{name:34s} {slim_run(os.path.join(args.slim, name))}")
+        return 0
+    if not args.table:
+        parser.error(f"name a table ({', '.join(TABLES + EXPERIMENTS)} or all), or --slim DIR")
     use_ray = have_ray() and not args.no_ray
     if args.address and not have_ray():
         parser.error("--address needs Ray: pip install 'ray[default]'")

@@ -769,6 +769,17 @@ def save_checkpoint(path: str, payload: dict) -> None:
     os.replace(tmp, path)
 
 
+RESUME_ONLY = ("optimizer", "rng")
+"""Checkpoint entries that only an exact --resume needs; evaluation reads the rest (model, config, counters)."""
+
+
+def policy_checkpoint(ckpt: dict) -> dict:
+    """A checkpoint without RESUME_ONLY (the optimiser's and the RNGs' state): about half the file, the same
+    policy, config and counters, so it evaluates exactly as the full one. The committed runs keep this form
+    (sweep.py --slim); train.py --resume refuses it in one line (resolve_resume)."""
+    return {**{k: v for k, v in ckpt.items() if k not in RESUME_ONLY}, "policy_only": True}
+
+
 class DamagedRun(ValueError):
     """A run folder whose checkpoint.pt or config.json cannot be read; the message says which file and what to do."""
 
@@ -898,6 +909,10 @@ def resolve_resume(args: Args, explicit: set) -> tuple[Args, dict]:
     """Continue a run: its saved config wins; only --episodes (the budget) may change, and --compile
     (speed, not the equations) is this process's own."""
     ckpt = load_checkpoint(args.resume)
+    if ckpt.get("policy_only"):
+        raise ValueError(f"{args.resume} holds the policy only (no optimiser or RNG state: a slimmed committed run), "
+                         f"which evaluates but cannot continue exactly; retrain it with the command in its "
+                         f"commands.txt, or take its full checkpoint from git history (docs/reproducing.md)")
     saved = saved_args(ckpt["config"])
     for name in sorted(explicit - {"resume", "episodes", "compile"}):
         if getattr(args, name) != getattr(saved, name):

@@ -1,6 +1,7 @@
 """evaluate.py: the real script on checkpoints that train.py wrote, and the definitions behind the tables."""
 
 import csv
+import dataclasses
 import json
 import os
 import subprocess
@@ -9,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -610,3 +612,30 @@ def test_the_bandwidth_curve_runs_from_no_comm_at_density_0_to_no_scheduler_at_1
     with open(tmp_path / "fig_bandwidth.csv") as fh:
         assert [r["setting"] for r in csv.DictReader(fh)] == [p["setting"] for p in points]
     assert evaluate.plot_bandwidth(results[:1], evaluate.Args(results=str(tmp_path / "none"))) == []  # no IntNet run
+
+
+def test_a_slimmed_run_evaluates_as_before_from_its_re_keyed_cache_and_refuses_to_resume(runs_dir, evaluated, tmp_path):
+    """sweep.slim_run: the checkpoint loses the optimiser and RNG state only, so the slim file evaluates to
+    exactly the cached result (which it re-keys instead of evaluating again); --resume refuses it in one line."""
+    import shutil
+    import sweep
+
+    run_dir = tmp_path / "intersection__intnet__0"
+    shutil.copytree(runs_dir / "intersection__intnet__0", run_dir)
+    full = train.load_checkpoint(str(run_dir))
+    cache_name = next(n for n in os.listdir(run_dir) if n.startswith("eval_"))
+    before = json.loads((run_dir / cache_name).read_text())
+    assert "re-keyed" in sweep.slim_run(str(run_dir)) and sweep.slim_run(str(run_dir)) == "already policy-only"
+    slim = train.load_checkpoint(str(run_dir))
+    assert set(full) - set(slim) == {"optimizer", "rng"} and slim["policy_only"]
+    assert all(torch.equal(full["model"][k], slim["model"][k]) for k in full["model"])
+    after = json.loads((run_dir / cache_name).read_text())
+    assert after["checkpoint_sha256"] == evaluate.checkpoint_digest(str(run_dir / "checkpoint.pt")) != before["checkpoint_sha256"]
+    assert {k: v for k, v in after.items() if k != "checkpoint_sha256"} == {k: v for k, v in before.items() if k != "checkpoint_sha256"}
+    run = evaluate.find_runs(str(tmp_path))[0]
+    args = evaluate.Args(runs=str(tmp_path), episodes=before["episodes"], workers=1)
+    assert evaluate.evaluate_run(run, args)["per_episode"] == before["per_episode"]  # the cache hits
+    fresh = evaluate.evaluate_run(run, dataclasses.replace(args, force=True))  # played again from the slim file
+    assert fresh["per_episode"] == before["per_episode"] and fresh["arrival_rate"] == before["arrival_rate"]
+    result = run_script("train.py", "--resume", str(run_dir), "--episodes", "6")
+    assert result.returncode == 2 and "holds the policy only" in result.stderr and "Traceback" not in result.stderr
