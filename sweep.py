@@ -348,7 +348,7 @@ def run_all(todo: list[tuple[str, list[str], str]], use_ray: bool, address, cpus
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("table", nargs="*", choices=TABLES + EXPERIMENTS + ("all",),
+    parser.add_argument("table", nargs="*", metavar="{" + ",".join(TABLES + EXPERIMENTS + ("all",)) + "}",
                         help="which tables' runs, in this order (all = every table's; a run shared by two is run once); "
                              "not tables of the paper: coordination, the learner candidates of docs/coordination.md; "
                              "bandwidth, IntNet at each price on links of BANDWIDTH_PRICES with its end points "
@@ -400,6 +400,8 @@ def main(argv=None) -> int:
     if args.slim:
         if args.table:
             parser.error("--slim DIR names no table: it slims the run folders already under DIR")
+        if not os.path.isdir(args.slim):
+            parser.error(f"--slim {args.slim}: no such folder (give the folder that holds the run folders, e.g. results/runs)")
         folders = sorted(n for n in os.listdir(args.slim) if os.path.exists(os.path.join(args.slim, n, "checkpoint.pt")))
         globs = [g.strip() for g in args.only.split(",") if g.strip()]
         folders = [n for n in folders if not globs or any(fnmatch.fnmatchcase(n, g) for g in globs)]
@@ -411,6 +413,9 @@ def main(argv=None) -> int:
         return 0
     if not args.table:
         parser.error(f"name a table ({', '.join(TABLES + EXPERIMENTS)} or all), or --slim DIR")
+    unknown = [t for t in args.table if t not in TABLES + EXPERIMENTS + ("all",)]
+    if unknown:  # checked here, not by argparse's choices, which refuse an empty list of tables
+        parser.error(f"unknown table {', '.join(map(repr, unknown))}; valid: {', '.join(TABLES + EXPERIMENTS)} or all")
     use_ray = have_ray() and not args.no_ray
     if args.address and not have_ray():
         parser.error("--address needs Ray: pip install 'ray[default]'")

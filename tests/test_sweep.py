@@ -160,6 +160,10 @@ def test_several_tables_run_in_the_order_given_and_shared_runs_once(tmp_path, sw
     (["table1", "--seeds", "a,b"], "--seeds must be comma-separated integers"),
     (["table1", "--episodes", "0"], "--episodes must be a positive integer"),
     (["table1", "--train-flags", "--bogus 1"], "is not valid for train.py"),
+    (["tabel1"], "unknown table 'tabel1'"),
+    ([], "name a table"),
+    (["table3", "--slim", "results/runs"], "--slim DIR names no table"),
+    (["--slim", "no/such/folder"], "no such folder"),
 ])
 def test_bad_flags_exit_2(flags, expected, sweep_main):
     result = sweep_main(*flags, "--dry-run")
