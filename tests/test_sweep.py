@@ -155,8 +155,8 @@ def test_several_tables_run_in_the_order_given_and_shared_runs_once(tmp_path, sw
 @pytest.mark.parametrize("flags, expected", [
     (["table3", "--only", "merge__*"], "--only: 'merge__*' matches none of the 6 run folders of table3"),
     (["table1", "--only", "merge__*,intersecton__*"], "--only: 'intersecton__*' matches none of the 60"),
-    (["table1", "tableX"], "invalid choice: 'tableX'"),
-    (["table9"], "invalid choice: 'table9'"),
+    (["table1", "tableX"], "unknown table 'tableX'"),
+    (["table9"], "unknown table 'table9'"),
     (["table1", "--seeds", "a,b"], "--seeds must be comma-separated integers"),
     (["table1", "--episodes", "0"], "--episodes must be a positive integer"),
     (["table1", "--train-flags", "--bogus 1"], "is not valid for train.py"),
