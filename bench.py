@@ -5,6 +5,7 @@
     python bench.py model   # IntNet forward+backward agent-steps/s on a 200-step rollout batch
     python bench.py train   # training env steps/s (learning included), engine vs highway-env backend
     python bench.py compile # train.py --compile vs eager, IntNet, continued from one checkpoint
+    python bench.py profile # where a training update's time goes (cProfile: collect, forward's parts, backward)
     python bench.py engine  # engine.py vs env.py env steps/s per core, random actions, B = 256
     python bench.py parity  # engine.py vs env.py step by step: 200 episodes per scenario and policy
 
@@ -346,9 +347,76 @@ def bench_parity(episodes: int, scenarios=None, policy_names=None) -> None:
                 print(f"    seed {d.seed}, step {d.step}: {d.what}: {d.detail}")
 
 
+# --------------------------------------------------------------------------------- profile
+def _profiled():
+    """(label, function) rows of bench_profile, outermost first: the indented rows are parts of the row above."""
+    import inspect
+
+    import torch
+
+    import engine
+    import intnet
+    import train
+
+    rows = (("collect: the rollout", train.collect_rollout),
+            ("  model forward (with autograd)", intnet.IntNet.forward),
+            ("    H-step imagination (Eqs. 2-4)", intnet.IntNet.predict_intentions),
+            ("    GAT attention (Eq. 5), all rounds", intnet.gat_attention),
+            ("    schedulers", intnet.CommScheduler.forward),
+            ("    encoder LSTM", intnet.ObservationEncoder.forward),
+            ("    observation predictor f_obs", intnet.ObservationPredictor.forward),
+            ("  simulator step (engine.py)", engine.BatchedScenario.step),
+            ("learn: the update", train.a2c_update),
+            ("  losses (Eqs. 6-7)", train.compute_losses),
+            ("  backward", torch.Tensor.backward),
+            ("  optimiser step", torch.optim.RMSprop.step))
+    return [(label, inspect.unwrap(fn).__code__) for label, fn in rows]
+
+
+def bench_profile(episodes: int, scenario: str, method: str, warm: int = 200) -> None:
+    """Where the time of training goes: cProfile over `episodes` episodes of the real train.py (eager, one
+    torch thread, the project's defaults, the engine). The profiled run continues the committed 100k-episode
+    run results/runs/<scenario>__<method>__0 (a trained policy plays episodes of the lengths that training
+    spends most of its time on) when its checkpoint is resumable, else a fresh `warm`-episode run; a short
+    run before it in the same process keeps numba's and torch's start-up out of the profile. Prints each
+    _profiled function's cumulative seconds and its share of the profiled wall time (cProfile counts a
+    recursive function once). cProfile's overhead inflates Python-heavy rows: read the shares, not the seconds."""
+    import cProfile
+    import os
+    import pstats
+    import shutil
+    import tempfile
+
+    import train
+
+    base = ["--scenario", scenario, "--method", method, "--learner-threads", "1", "--no-tensorboard"]
+    committed = os.path.join("results", "runs", f"{scenario}__{method}__0")
+    with tempfile.TemporaryDirectory() as tmp:
+        train.main(base + ["--episodes", "20", "--out", tmp, "--run-name", "startup"])  # start-up, not profiled
+        if os.path.exists(os.path.join(committed, "checkpoint.pt")) and "optimizer" in train.load_checkpoint(committed):
+            shutil.copytree(committed, f"{tmp}/run")
+            source = f"{committed} (trained)"
+        else:
+            train.main(base + ["--episodes", str(warm), "--out", tmp, "--run-name", "run"])
+            source = f"a fresh {warm}-episode run"
+        start_episodes = train.load_checkpoint(f"{tmp}/run")["episodes"]
+        profile = cProfile.Profile()
+        start = time.perf_counter()
+        profile.runcall(train.main, ["--resume", f"{tmp}/run", "--episodes", str(start_episodes + episodes),
+                                     "--learner-threads", "1"])
+        total = time.perf_counter() - start
+        stats = pstats.Stats(profile).stats
+    cumulative = {key: row[3] for key, row in stats.items()}  # (file, line, name) -> cumulative seconds
+    print(f"train.py {' '.join(base)}: {episodes} episodes continuing {source}, {total:.1f} s profiled (cProfile on)")
+    for label, code in _profiled():
+        seconds = cumulative.get((code.co_filename, code.co_firstlineno, code.co_name))
+        if seconds is not None:
+            print(f"  {label:<40} {seconds:7.2f} s  {100 * seconds / total:5.1f}%")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=["env", "lidar", "model", "train", "compile", "engine", "parity"], help="what to benchmark")
+    parser.add_argument("what", choices=["env", "lidar", "model", "train", "compile", "profile", "engine", "parity"], help="what to benchmark")
     parser.add_argument("--repeats", type=int, default=5, help="repeats; the median is printed")
     parser.add_argument("--steps", type=int, default=300, help="env steps (env) or states (lidar) per repeat")
     parser.add_argument("--episodes", type=int, default=1200, help="training episodes per repeat (train), "
@@ -368,6 +436,8 @@ def main() -> None:
         bench_train(args.episodes, args.repeats)
     elif args.what == "compile":
         bench_compile(args.episodes, args.scenario, args.method)
+    elif args.what == "profile":
+        bench_profile(args.episodes if "--episodes" in sys.argv else 400, args.scenario, args.method)
     elif args.what == "engine":
         bench_engine(args.steps, args.repeats)
     elif args.what == "parity":
