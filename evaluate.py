@@ -110,8 +110,8 @@ class Args:
     """simulator of the test episodes: highway-env (env.py, the reference; default) | engine (engine.py,
     the same episodes compiled, faster; its evaluations are cached apart). Rendering uses env.py"""
     references: bool = True
-    """skip the reference policies (each constant action, uniform random, the privileged rule policy of
-    policies.py): neither evaluate them nor read their caches (by default they are played on the same test seeds
+    """skip the reference policies (each constant action, uniform random and the privileged rule of rules.py,
+    as policies.make_policy builds them): neither evaluate them nor read their caches (by default they are played on the same test seeds
     for the scenarios and CAV counts of the evaluated runs, cached under --results/reference, and printed beside
     every run and in the tables). Faster, but the tables, runs.md and the plots then have no reference rows, no
     best-constant floor, no † verdicts and no constant twins, and --channel-sweep no floor; --method still

@@ -372,7 +372,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--slim", default=None, metavar="DIR",
                         help="run nothing, name no table: make every run folder under DIR (those matching --only) "
                              "policy-only (checkpoint.pt without optimiser or RNG state, half the bytes; cached "
-                             "evaluations re-keyed), as the committed runs are kept; such a run evaluates but no "
+                             "evaluations re-keyed), as results/bandwidth/runs is kept; such a run evaluates but no "
                              "longer resumes")
     parser.add_argument("--compile", action="store_true",
                         help="pass --compile (torch.compile of the model) to every train.py command, starts and "

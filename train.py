@@ -775,8 +775,8 @@ RESUME_ONLY = ("optimizer", "rng")
 
 def policy_checkpoint(ckpt: dict) -> dict:
     """A checkpoint without RESUME_ONLY (the optimiser's and the RNGs' state): about half the file, the same
-    policy, config and counters, so it evaluates exactly as the full one. The committed runs keep this form
-    (sweep.py --slim); train.py --resume refuses it in one line (resolve_resume)."""
+    policy, config and counters, so it evaluates exactly as the full one. Run folders take this form
+    (sweep.py --slim), as the committed bandwidth runs are; train.py --resume refuses it in one line (resolve_resume)."""
     return {**{k: v for k, v in ckpt.items() if k not in RESUME_ONLY}, "policy_only": True}
 
 
