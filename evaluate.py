@@ -304,7 +304,13 @@ def run_key(run: dict) -> dict:
     return {"scenario": a["scenario"], "method": a["method"], "seed": a["seed"], "n_agents": n,
             "horizon": a["horizon"], "scheduler": not a["no_scheduler"], "env_version": a.get("env_version", "v1"),
             "train_channel": train.trained_channel(a),
-            "comm_cost": float(a.get("comm_cost", 0.0))}  # a price on links (--comm-cost): not a paper cell unless 0
+            # a price on links (--comm-cost, or a density target --comm-target): a paper cell only without either
+            "comm_cost": float(a.get("comm_cost", 0.0)), "comm_target": price_target(a)}
+
+
+def price_target(a: dict):
+    """A run's density target and step as one hashable value: None (a fixed price or none), else (RHO, STEP)."""
+    return None if a.get("comm_target") is None else (float(a["comm_target"]), float(a["comm_target_step"]))
 
 
 def check_one_learner_per_cell(runs: list[dict], allow: bool = False) -> None:
@@ -879,19 +885,28 @@ ANY = object()
 """select(..., comm_cost=ANY): runs at every price on links."""
 
 
-def select(results: list[dict], comm_cost=0.0, **want) -> list[dict]:
-    """The results whose settings equal `want`. Runs trained with a price on links (--comm-cost) are not the
-    paper's: by default only unpriced runs (comm_cost 0) are selected; comm_cost=LAMBDA picks one price,
-    comm_cost=ANY every price. A result without the field (an older cache) is unpriced."""
-    return [r for r in results if all(r[k] == v for k, v in want.items())
-            and (comm_cost is ANY or r.get("comm_cost", 0.0) == comm_cost)]
+def select(results: list[dict], comm_cost=0.0, comm_target=None, **want) -> list[dict]:
+    """The results whose settings equal `want`. Runs trained with a price on links are not the paper's: by
+    default only unpriced runs (comm_cost 0, no comm_target) are selected; comm_cost=LAMBDA picks one fixed
+    price, comm_target=(RHO, STEP) one density target (whatever its starting price), comm_cost=ANY every run.
+    A result without the fields (an older cache) is unpriced."""
+    def priced_as_wanted(r):
+        if comm_cost is ANY:
+            return True
+        target = r.get("comm_target")
+        return target == comm_target and (target is not None or r.get("comm_cost", 0.0) == comm_cost)
+    return [r for r in results if all(r[k] == v for k, v in want.items()) and priced_as_wanted(r)]
 
 
-def link_prices(results: list[dict]) -> list[float]:
-    """The prices on links (--comm-cost > 0) of the IntNet intersection runs with a scheduler, ascending."""
-    return sorted({r.get("comm_cost", 0.0) for r in select(results, comm_cost=ANY, scenario="intersection",
-                                                             method="intnet", n_agents=default_n("intersection"),
-                                                             horizon=2, scheduler=True)} - {0.0})
+def link_prices(results: list[dict]) -> list[tuple[str, dict]]:
+    """The prices on links of the IntNet intersection runs with a scheduler, other than none: (label, the
+    select() arguments that pick its runs), fixed prices (--comm-cost) ascending, then density targets."""
+    runs = select(results, comm_cost=ANY, scenario="intersection", method="intnet", n_agents=default_n("intersection"),
+                  horizon=2, scheduler=True)
+    fixed = sorted({r.get("comm_cost", 0.0) for r in runs if r.get("comm_target") is None} - {0.0})
+    targets = sorted({tuple(r["comm_target"]) for r in runs if r.get("comm_target") is not None})
+    return ([(f"price {cost:g}", {"comm_cost": cost}) for cost in fixed]
+            + [(f"density target {rho:g} (step {step:g})", {"comm_target": (rho, step)}) for rho, step in targets])
 
 
 def main_config(results: list[dict], scenario: str) -> list[dict]:
@@ -1161,16 +1176,16 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
     # Priced runs (--comm-cost, not in the paper) get one row each below the paper's two.
     rows, csv_rows, missing, used = [], [], [], []
     cell = dict(scenario="intersection", method="intnet", n_agents=default_n("intersection"), horizon=2)
-    settings = [("No Scheduler", False, 0.0), ("Scheduler", True, 0.0)]
-    settings += [(f"Scheduler, price {cost:g}", True, cost) for cost in link_prices(results)]
-    for label, sched, cost in settings:
-        runs = select(results, **cell, scheduler=sched, comm_cost=cost)
+    settings = [("No Scheduler", False, {}), ("Scheduler", True, {})]  # (label, scheduler, price: select's arguments)
+    settings += [(f"Scheduler, {label}", True, price) for label, price in link_prices(results)]
+    for label, sched, price in settings:
+        runs = select(results, **cell, scheduler=sched, **price)
         used += runs
         columns = (("graph_density", 2), ("payload_bytes", 0), ("fleet_bytes_per_step", 0), ("arrival_rate", 1))
-        stats = [stat_row({"setting": label, "comm_cost": cost}, runs, metric) for metric, _ in columns]
+        stats = [stat_row({"setting": label}, runs, metric) for metric, _ in columns]
         rows.append([label] + [stat_text(stat, digits) for stat, (_, digits) in zip(stats, columns)])
         csv_rows += stats
-        if not runs and not cost:
+        if not runs and not price:
             missing.append(label)
     refs = references.get(("intersection", default_n("intersection")), {})  # floor and ceiling, same test seeds
     for name in floor_and_ceiling(refs):
@@ -1187,8 +1202,9 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
                             budget_note(used), "missing runs: " + (", ".join(missing) or "none"),
                             REFERENCE_NOTE + "; here the intersection's best constant action (by arrival) and the rule"]
                            + (["price: train.py --comm-cost LAMBDA (not in the paper), LAMBDA x graph density of the "
-                               "learned graphs added to the loss (intnet.communication_price); the paper's rows are "
-                               "unpriced; success against density: fig_bandwidth.png"] if len(settings) > 2 else [])))
+                               "learned graphs added to the loss (intnet.communication_price); density target: "
+                               "--comm-target RHO, the price adapted by dual ascent (train.adapt_price); the paper's "
+                               "rows are unpriced; success against density: fig_bandwidth.png"] if len(settings) > 2 else [])))
 
     # Fig. 8: success vs horizon H (IntNet, lane merging).
     rows, csv_rows, missing, used = [], [], [], []
@@ -1218,7 +1234,7 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
         r["constant_twin"], r["constant_twin_episodes"] = (twin[0], twin[1]) if twin else (None, None)
     with open(os.path.join(args.results, "runs.csv"), "w", newline="") as fh:
         fields = ["run", "env_version", "scenario", "method", "seed", "n_agents", "horizon", "scheduler", "comm_cost",
-                  "train_channel", "eval_channel", "trained_episodes", "mode", "episodes", "eval_seeds", "arrival_rate", "collision_rate",
+                  "comm_target", "train_channel", "eval_channel", "trained_episodes", "mode", "episodes", "eval_seeds", "arrival_rate", "collision_rate",
                   "team_return", "discounted_team_return", "graph_density", "payload_bytes", "fleet_bytes_per_step",
                   "delivered_fraction", "links_outside_range", "entropy", "explained_variance", *train.ACTION_SHARE_FIELDS,
                   *TRAINING_FIELDS, "updates", "late_train_arrival", "arrival_onset", "constant_twin", "constant_twin_episodes"]
@@ -1534,7 +1550,7 @@ def plot_learning_curves(runs: list[dict], args: Args, references: Optional[dict
             for method in METHOD_ORDER:
                 group = [r for r in runs if run_key(r)["scenario"] == sc and run_key(r)["method"] == method
                          and run_key(r)["n_agents"] == default_n(sc) and run_key(r)["horizon"] == 2 and run_key(r)["scheduler"]
-                         and run_key(r)["comm_cost"] == 0]
+                         and run_key(r)["comm_cost"] == 0 and run_key(r)["comm_target"] is None]
                 curves = [p for p in (read_progress(r) for r in group) if p is not None]
                 if not curves:
                     continue
@@ -1569,17 +1585,17 @@ def bandwidth_points(results: list[dict]) -> list[dict]:
     price on links (--comm-cost; 0 = the paper's scheduler) and IntNet without a scheduler (every link in
     range: density 1). Settings without runs are left out."""
     cell = dict(scenario="intersection", n_agents=default_n("intersection"), horizon=2)
-    settings = [("No-Comm", select(results, **cell, method="nocomm", scheduler=True), 0.0)]
-    settings += [(f"IntNet, price {cost:g}", select(results, **cell, method="intnet", scheduler=True, comm_cost=cost), cost)
-                 for cost in [0.0] + link_prices(results)]
-    settings += [("IntNet, no scheduler", select(results, **cell, method="intnet", scheduler=False), 0.0)]
+    settings = [("No-Comm", select(results, **cell, method="nocomm", scheduler=True), "none")]
+    settings += [(f"IntNet, {label}", select(results, **cell, method="intnet", scheduler=True, **price), label)
+                 for label, price in [("price 0", {})] + link_prices(results)]
+    settings += [("IntNet, no scheduler", select(results, **cell, method="intnet", scheduler=False), "none")]
     points = []
-    for label, runs, cost in settings:
+    for label, runs, price in settings:
         if not runs:
             continue
         densities = [0.0] * len(runs) if label == "No-Comm" else [r.get("graph_density") for r in runs]
         (d_mean, d_std, _), (a_mean, a_std, n) = aggregate(densities), aggregate([r["arrival_rate"] for r in runs])
-        points.append({"setting": label, "comm_cost": cost, "n_seeds": n, "density_mean": d_mean, "density_std": d_std,
+        points.append({"setting": label, "price": price, "n_seeds": n, "density_mean": d_mean, "density_std": d_std,
                        "arrival_mean": a_mean, "arrival_std": a_std,
                        "collision_mean": aggregate([r["collision_rate"] for r in runs])[0],
                        "seeds": " ".join(str(r["seed"]) for r in runs),
@@ -2032,7 +2048,8 @@ def evaluate_main(args: Args) -> int:
         written += plot_bandwidth(results, args, references)
         fig7_runs = [r for r in version_runs if os.path.exists(r["checkpoint"]) and run_key(r)["scenario"] == "intersection"
                      and run_key(r)["method"] == "intnet" and run_key(r)["n_agents"] == default_n("intersection")]
-        fig7_runs.sort(key=lambda r: (not run_key(r)["scheduler"], run_key(r)["comm_cost"] != 0, run_key(r)["horizon"] != 2,
+        fig7_runs.sort(key=lambda r: (not run_key(r)["scheduler"], run_key(r)["comm_cost"] != 0 or run_key(r)["comm_target"] is not None,
+                                      run_key(r)["horizon"] != 2,
                                       run_key(r)["seed"]))
         if fig7_runs:
             path = plot_comm_heatmaps(fig7_runs[0], args)

@@ -67,6 +67,8 @@ Choices where the paper is ambiguous (each is also commented at the line that im
      the paper. The paper's loss has no such term (its Table III density of 0.41 comes from L_AC alone); MAGIC's
      code has none either (its graph sparsity is whatever the policy gradient makes of it). Without a price the
      straight-through gradient only says whether a link helps the policy, so the density drifts to 0 or 1.
+     train.py --comm-target RHO makes LAMBDA the Lagrange multiplier of "density <= RHO" instead, adapted by
+     dual ascent after every update (train.adapt_price): a stated bandwidth budget rather than a price.
 """
 
 from __future__ import annotations

@@ -67,6 +67,8 @@ TABLES = ("table1", "table2", "table3", "fig8")
 EXPERIMENTS = ("coordination", "bandwidth")  # not tables of the paper: docs/coordination.md, docs/bandwidth.md
 BANDWIDTH_PRICES = (1e-4, 3e-4, 1e-3, 3e-3)
 """--comm-cost values of the bandwidth sweep (docs/bandwidth.md); 0, the paper's scheduler, is Table III's run"""
+BANDWIDTH_TARGETS = ((0.4, 3e-4),)
+"""(--comm-target, --comm-target-step) of the bandwidth sweep: a density target met by dual ascent on the price"""
 PPO = ("--algo", "ppo", "--gae-lambda", "0.95", "--optimizer", "adam", "--lr", "3e-4", "--batch-size", "50",
        "--ppo-minibatches", "2", "--entropy-coeff", "0.01", "--value-coeff", "0.5", "--max-grad-norm", "0.5")
 COORDINATION = {
@@ -123,6 +125,8 @@ def table_runs(table: str, seeds) -> list[Run]:
             runs += [Run(base + ("nocomm",) + seed), Run(base + ("intnet",) + seed),
                      Run(base + ("intnet", "--no-scheduler") + seed)]
             runs += [Run(base + ("intnet", "--comm-cost", f"{cost:g}") + seed) for cost in BANDWIDTH_PRICES]
+            runs += [Run(base + ("intnet", "--comm-target", f"{rho:g}", "--comm-target-step", f"{step:g}") + seed)
+                     for rho, step in BANDWIDTH_TARGETS]
         elif table == "fig8":
             runs += [Run(("--scenario", "merge", "--method", "intnet") + (() if h == 2 else ("--horizon", str(h))) + seed)
                      for h in FIG8_HORIZONS]
@@ -351,7 +355,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("table", nargs="*", metavar="{" + ",".join(TABLES + EXPERIMENTS + ("all",)) + "}",
                         help="which tables' runs, in this order (all = every table's; a run shared by two is run once); "
                              "not tables of the paper: coordination, the learner candidates of docs/coordination.md; "
-                             "bandwidth, IntNet at each price on links of BANDWIDTH_PRICES with its end points "
+                             "bandwidth, IntNet at each price on links of BANDWIDTH_PRICES and density target of "
+                             "BANDWIDTH_TARGETS, with its end points "
                              "(docs/bandwidth.md)")
     parser.add_argument("--seeds", default="0,1,2", help="comma-separated run seeds (the paper: three) (default: 0,1,2)")
     parser.add_argument("--episodes", type=int, default=PAPER_EPISODES,

@@ -170,7 +170,15 @@ class Args:
     comm_cost: float = 0.0
     """price on bandwidth (not in the paper; intnet.communication_price): add LAMBDA x (links used / links
     possible) per step of the learned graphs to the loss, through the schedulers' straight-through estimator;
-    0 = the paper; IntNet and MAGIC (the methods with a learned scheduler); run name suffix -cc<LAMBDA>"""
+    0 = the paper; IntNet and MAGIC (the methods with a learned scheduler); run name suffix -cc<LAMBDA>.
+    With --comm-target, the price's starting value"""
+    comm_target: Optional[float] = None
+    """a graph-density target RHO in (0, 1) instead of a fixed price (not in the paper): the price becomes the
+    Lagrange multiplier of "density <= RHO", raised after every update by --comm-target-step x (the update's
+    density - RHO) and never below 0 (dual ascent, train.adapt_price), starting at --comm-cost; logged as
+    comm_lambda in progress.csv; run name suffix -ct<RHO>[s<STEP>]"""
+    comm_target_step: float = 1e-3
+    """--comm-target: the dual ascent's step size (price change per unit of density above the target)"""
     obs_loss_coeff: float = 1.0
     """weight of the observation-prediction loss Eq. (6) when the model predicts (IntNet)"""
     max_grad_norm: float = 0.0
@@ -290,8 +298,12 @@ def parse_args(argv=None) -> tuple[Args, set]:
         problems.append(f"--ppo-clip must be in (0, 1), got {args.ppo_clip}")
     if args.comm_cost < 0:
         problems.append(f"--comm-cost must be >= 0 (0 = the paper: no price on links), got {args.comm_cost}")
-    if args.comm_cost > 0 and (args.method not in ("intnet", "magic") or args.no_scheduler):
-        problems.append(f"--comm-cost prices the links of a learned scheduler: IntNet or MAGIC without --no-scheduler, "
+    if args.comm_target is not None and not 0.0 < args.comm_target < 1.0:
+        problems.append(f"--comm-target must be a graph density in (0, 1), got {args.comm_target}")
+    if args.comm_target_step <= 0:
+        problems.append(f"--comm-target-step must be positive, got {args.comm_target_step}")
+    if (args.comm_cost > 0 or args.comm_target is not None) and (args.method not in ("intnet", "magic") or args.no_scheduler):
+        problems.append(f"--comm-cost/--comm-target price the links of a learned scheduler: IntNet or MAGIC without --no-scheduler, "
                         f"not --method {args.method}{' --no-scheduler' if args.no_scheduler else ''}")
     if args.algo == "ppo" and args.ppo_minibatches > args.streams:
         problems.append(f"--ppo-minibatches {args.ppo_minibatches} must not exceed --streams {args.streams} "
@@ -617,13 +629,22 @@ def compute_losses(rollout: dict, reward_type: str, args: Args, critic=None, max
 
 def price_links(losses: dict, link_usage, args: Args):
     """--comm-cost: LAMBDA x intnet.communication_price (the rollout's graph density, straight-through), logged
-    as losses["comm_price"]; 0 without a price or a learned scheduler."""
+    as losses["comm_price"]; 0 without a price or a learned scheduler. With --comm-target the density is
+    measured even while the price is 0 (adapt_price needs it)."""
     import intnet
 
-    if not args.comm_cost or link_usage is None:
+    if not (args.comm_cost or args.comm_target is not None) or link_usage is None:
         return 0.0
     losses["comm_price"] = intnet.communication_price(link_usage)
     return args.comm_cost * losses["comm_price"]
+
+
+def adapt_price(price: float, density: float, args: Args) -> float:
+    """--comm-target: one step of dual ascent on the price of "density <= RHO" (not in the paper):
+        lambda <- max(0, lambda + step * (density - RHO))
+    where density is the last update's graph density (losses["comm_price"]). A graph denser than the
+    target raises the price, a sparser one lowers it; at a fixed point the density is RHO or the price 0."""
+    return max(0.0, price + args.comm_target_step * (density - args.comm_target))
 
 
 def gradient_step(loss, params: list, optimizer, args: Args, update: int):
@@ -746,6 +767,9 @@ def default_run_name(args: Args, default_n_cavs: int) -> str:
         variant += f"-{args.critic}"
     if args.comm_cost:
         variant += f"-cc{args.comm_cost:g}"
+    if args.comm_target is not None:
+        default_step = Args.comm_target_step
+        variant += f"-ct{args.comm_target:g}" + ("" if args.comm_target_step == default_step else f"s{args.comm_target_step:g}")
     channel = trained_channel(dataclasses.asdict(args))
     if channel != "none":  # e.g. merge__intnet-p0.2__0
         variant += f"-{channel}"
@@ -802,7 +826,7 @@ def load_checkpoint(path: str) -> dict:
 
 CSV_FIELDS = ["update", "episodes", "env_steps", "wall_s", "arrival_rate", "collision_rate", "team_return",
               "episode_len", "loss", "ac_loss", "obs_loss", "entropy", "explained_variance", *ACTION_SHARE_FIELDS, "grad_norm", "lr", "graph_density",
-              "graph_density_step_mean", "links_outside_range", "clip_fraction", "comm_price", "collect_s", "learn_s",
+              "graph_density_step_mean", "links_outside_range", "clip_fraction", "comm_price", "comm_lambda", "collect_s", "learn_s",
               "episodes_per_s", "env_steps_per_s"]
 
 
@@ -992,7 +1016,7 @@ def restore(ckpt: Optional[dict], args: Args, model, critic, optimizer, envs) ->
     """The run's progress counters: fresh, or the checkpoint's with its weights, optimiser state and RNG states
     restored; the B streams start at the episodes the counters say (exactly where a checkpoint left them)."""
     progress = dict(episodes=0, updates=0, env_steps=0, wall_s=0.0, episodes_started=0, stream_episodes=None,
-                    lr_anchor=None)
+                    lr_anchor=None, comm_lambda=args.comm_cost)
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         if critic is not None:
@@ -1046,7 +1070,7 @@ def log_update(csv_path: str, tb, progress: dict, rollout: dict, losses: dict, g
     n = len(rollout["episodes"])
     row = {"update": progress["updates"], "episodes": progress["episodes"], "env_steps": progress["env_steps"],
            "wall_s": round(progress["wall_s"], 3), **update_stats(rollout),
-           "obs_loss": float("nan"), "clip_fraction": float("nan"), "comm_price": float("nan"),
+           "obs_loss": float("nan"), "clip_fraction": float("nan"), "comm_price": float("nan"), "comm_lambda": float("nan"),
            **{k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in losses.items()},
            "grad_norm": float(grad_norm), "lr": lr, "collect_s": round(t1 - t0, 4), "learn_s": round(t2 - t1, 4),
            "episodes_per_s": n / (t2 - t0), "env_steps_per_s": rollout["env_steps"] / (t2 - t0)}
@@ -1118,8 +1142,14 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
             lr = scheduled_lr(args, progress["episodes"], progress["lr_anchor"])
             for group in optimizer.param_groups:
                 group["lr"] = lr
-            losses, grad_norm = update_rule(model, critic, optimizer, rollout, reward_type, args,
+            price = progress["comm_lambda"]  # the price on links this update pays: --comm-cost, or dual ascent's
+            update_args = args if args.comm_target is None else dataclasses.replace(args, comm_cost=price)
+            losses, grad_norm = update_rule(model, critic, optimizer, rollout, reward_type, update_args,
                                             progress["updates"] + 1, max_steps)
+            if "comm_price" in losses:
+                losses["comm_lambda"] = price
+                if args.comm_target is not None:  # dual ascent on "density <= RHO", for the next update
+                    progress["comm_lambda"] = adapt_price(price, float(losses["comm_price"]), args)
             progress.update(updates=progress["updates"] + 1, episodes=progress["episodes"] + len(episodes),
                             env_steps=progress["env_steps"] + rollout["env_steps"],
                             stream_episodes=envs.episode_index.tolist(),  # each stream's next, unplayed episode

@@ -596,6 +596,25 @@ def test_a_price_on_links_keeps_its_runs_out_of_the_papers_cells_and_gives_them_
     assert float(cell["mean"]) == 70.0 and cell["n_seeds"] == "2"
 
 
+def test_a_density_target_is_a_setting_of_its_own_whatever_price_it_starts_from(tmp_path):
+    """--comm-target runs (dual ascent from --comm-cost) form one Table III row per (target, step), apart from
+    the fixed prices and from the paper's unpriced scheduler, even when they start at price 0."""
+    target = lambda r, rho, step: {**r, "comm_target": (rho, step)}  # noqa: E731
+    results = [fake_result("intersection", "intnet", 0, 70.0, density=1.0),
+               target(fake_result("intersection", "intnet", 0, 50.0, density=0.4), 0.4, 1e-3),
+               target(fake_result("intersection", "intnet", 1, 60.0, density=0.5), 0.4, 1e-3),
+               target(fake_result("intersection", "intnet", 0, 20.0, density=0.0), 0.4, 1e-4),
+               priced(fake_result("intersection", "intnet", 0, 30.0, density=0.0), 1e-3)]
+    evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)))
+    table3 = (tmp_path / "table3_scheduler.md").read_text()
+    labels = [line.split(" | ")[0] for line in table3.splitlines() if line.startswith("| Scheduler")]
+    assert labels == ["| Scheduler", "| Scheduler, price 0.001", "| Scheduler, density target 0.4 (step 0.0001)",
+                      "| Scheduler, density target 0.4 (step 0.001)"]
+    assert "| Scheduler | 1.00 (n=1) " in table3 and "| 0.45 ± 0.07 " in table3 and "55.0 ± 7.1" in table3
+    assert [p["setting"] for p in evaluate.bandwidth_points(results)][-2:] == [
+        "IntNet, density target 0.4 (step 0.0001)", "IntNet, density target 0.4 (step 0.001)"]
+
+
 def test_the_bandwidth_curve_runs_from_no_comm_at_density_0_to_no_scheduler_at_1(tmp_path):
     results = [fake_result("intersection", "nocomm", 0, 50.0, density=float("nan")),
                fake_result("intersection", "intnet", 0, 70.0, density=0.9),

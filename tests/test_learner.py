@@ -139,6 +139,35 @@ def test_comm_cost_is_named_logged_and_refused_without_a_learned_scheduler(tmp_p
     assert all(abs(float(r["comm_price"]) - float(r["graph_density_step_mean"])) < 1e-5 for r in rows)
 
 
+def test_a_density_target_adapts_the_price_by_dual_ascent_and_resumes_with_it(tmp_path):
+    """--comm-target RHO: each update pays the price the last one left, lambda <- max(0, lambda + step x
+    (density - RHO)) from --comm-cost on (train.adapt_price), logged as comm_lambda; the price is part of the
+    checkpoint, so a resumed run goes on with it exactly."""
+    bad = run_train(*TINY, "--comm-target", "1.2", "--out", str(tmp_path))
+    assert bad.returncode == 2 and "--comm-target must be a graph density in (0, 1)" in bad.stderr
+    flags = (*TINY, "--comm-target", "0.2", "--comm-target-step", "0.05", "--comm-cost", "0.01")
+    result = run_train(*flags, "--episodes", "16", "--out", str(tmp_path / "a"))
+    assert result.returncode == 0, result.stderr
+    run = tmp_path / "a" / "intersection__intnet-cc0.01-ct0.2s0.05__0"
+    rows = read_rows(run)
+    prices, densities = [float(r["comm_lambda"]) for r in rows], [float(r["comm_price"]) for r in rows]
+    assert len(rows) >= 3 and prices[0] == 0.01
+    assert prices[1:] == pytest.approx([max(0.0, p + 0.05 * (d - 0.2)) for p, d in zip(prices, densities)][:-1])
+    assert prices[-1] != prices[0]  # the densities are not all at the target: the price moved
+    assert train.load_checkpoint(str(run))["progress"]["comm_lambda"] == pytest.approx(
+        max(0.0, prices[-1] + 0.05 * (densities[-1] - 0.2)))
+    # resumed in two halves: the same rows as the uninterrupted run
+    half = run_train(*flags, "--episodes", "6", "--out", str(tmp_path / "b"))
+    assert half.returncode == 0, half.stderr
+    run_b = tmp_path / "b" / run.name
+    rest = run_train("--resume", str(run_b), "--episodes", "16")
+    assert rest.returncode == 0, rest.stderr
+    assert read_rows(run_b) == rows and same_params(params(run_b), params(run))
+    fixed = run_train(*TINY, "--comm-cost", "0.5", "--episodes", "4", "--out", str(tmp_path / "c"))
+    assert all(float(r["comm_lambda"]) == 0.5 for r in read_rows(tmp_path / "c" / "intersection__intnet-cc0.5__0"))
+    assert fixed.returncode == 0
+
+
 def test_evaluation_reads_a_central_runs_values_from_its_critic(tmp_path):
     """The policy head's value is untrained in a --critic central run: evaluate.py's explained variance must
     come from the checkpoint's critic on the recorded observations."""

@@ -223,5 +223,6 @@ def test_collect_finds_a_command_that_follows_a_killed_runs_progress_bar(tmp_pat
 
 def test_the_bandwidth_sweep_spans_no_comm_every_price_and_no_scheduler():
     assert names("bandwidth") == (["intersection__nocomm__0", "intersection__intnet__0", "intersection__intnet-nosched__0"]
-                                  + [f"intersection__intnet-cc{c:g}__0" for c in sweep.BANDWIDTH_PRICES])
+                                  + [f"intersection__intnet-cc{c:g}__0" for c in sweep.BANDWIDTH_PRICES]
+                                  + [f"intersection__intnet-ct{r:g}s{s:g}__0" for r, s in sweep.BANDWIDTH_TARGETS])
     assert all(0 < c < 1 for c in sweep.BANDWIDTH_PRICES) and list(sweep.BANDWIDTH_PRICES) == sorted(sweep.BANDWIDTH_PRICES)
