@@ -1623,14 +1623,18 @@ def plot_bandwidth(results: list[dict], args: Args, references: Optional[dict] =
         writer.writerows(points)
     fig, ax = plt.subplots(figsize=(6, 4.5))
     for p in points:
-        ax.errorbar(p["density_mean"], p["arrival_mean"], xerr=np.nan_to_num(p["density_std"]),
-                    yerr=np.nan_to_num(p["arrival_std"]), marker="o", capsize=3, linestyle="none",
-                    label=f"{p['setting']} (n={p['n_seeds']})")
+        bars = ax.errorbar(p["density_mean"], p["arrival_mean"], xerr=np.nan_to_num(p["density_std"]),
+                           yerr=np.nan_to_num(p["arrival_std"]), marker="o", capsize=3, linestyle="none",
+                           label=f"{p['setting']} (n={p['n_seeds']})")
+        # each seed as a small dot of the same colour: a mean over seeds that end at 0 and at 0.9 is no seed's
+        seeds = [(float(d), float(a)) for d, a in zip(p["densities"].split(), p["arrivals"].split())]
+        if len(seeds) > 1:
+            ax.scatter(*zip(*seeds), s=12, alpha=0.45, color=bars[0].get_color())
     draw_references(ax, (references or {}).get(("intersection", default_n("intersection")), {}), "arrival_rate")
     ax.set_xlim(-0.05, 1.05)
     ax.set_xlabel("graph density (links used / links in range)")
     ax.set_ylabel("test success rate (%)")
-    ax.set_title("Success vs bandwidth (IntNet, intersection)")
+    ax.set_title("Success vs bandwidth (IntNet, intersection)\nmean ± std over seeds; small dots: single seeds", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2)
     fig.tight_layout()
