@@ -308,6 +308,11 @@ def run_key(run: dict) -> dict:
             "comm_cost": float(a.get("comm_cost", 0.0)), "comm_target": price_target(a)}
 
 
+def unpriced(key: dict) -> bool:
+    """Whether a run (its run_key, or a result) was trained without a price on links: the paper's setting."""
+    return key.get("comm_cost", 0.0) == 0 and key.get("comm_target") is None
+
+
 def price_target(a: dict):
     """A run's density target and step as one hashable value: None (a fixed price or none), else (RHO, STEP)."""
     return None if a.get("comm_target") is None else (float(a["comm_target"]), float(a["comm_target_step"]))
@@ -893,8 +898,9 @@ def select(results: list[dict], comm_cost=0.0, comm_target=None, **want) -> list
     def priced_as_wanted(r):
         if comm_cost is ANY:
             return True
-        target = r.get("comm_target")
-        return target == comm_target and (target is not None or r.get("comm_cost", 0.0) == comm_cost)
+        if comm_target is not None:  # a density target, whatever price it started from
+            return r.get("comm_target") == comm_target
+        return r.get("comm_target") is None and r.get("comm_cost", 0.0) == comm_cost
     return [r for r in results if all(r[k] == v for k, v in want.items()) and priced_as_wanted(r)]
 
 
@@ -1550,7 +1556,7 @@ def plot_learning_curves(runs: list[dict], args: Args, references: Optional[dict
             for method in METHOD_ORDER:
                 group = [r for r in runs if run_key(r)["scenario"] == sc and run_key(r)["method"] == method
                          and run_key(r)["n_agents"] == default_n(sc) and run_key(r)["horizon"] == 2 and run_key(r)["scheduler"]
-                         and run_key(r)["comm_cost"] == 0 and run_key(r)["comm_target"] is None]
+                         and unpriced(run_key(r))]
                 curves = [p for p in (read_progress(r) for r in group) if p is not None]
                 if not curves:
                     continue
@@ -2052,8 +2058,7 @@ def evaluate_main(args: Args) -> int:
         written += plot_bandwidth(results, args, references)
         fig7_runs = [r for r in version_runs if os.path.exists(r["checkpoint"]) and run_key(r)["scenario"] == "intersection"
                      and run_key(r)["method"] == "intnet" and run_key(r)["n_agents"] == default_n("intersection")]
-        fig7_runs.sort(key=lambda r: (not run_key(r)["scheduler"], run_key(r)["comm_cost"] != 0 or run_key(r)["comm_target"] is not None,
-                                      run_key(r)["horizon"] != 2,
+        fig7_runs.sort(key=lambda r: (not run_key(r)["scheduler"], not unpriced(run_key(r)), run_key(r)["horizon"] != 2,
                                       run_key(r)["seed"]))
         if fig7_runs:
             path = plot_comm_heatmaps(fig7_runs[0], args)

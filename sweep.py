@@ -166,6 +166,28 @@ def command(run: Run, out: str, episodes: int, compile: bool = False) -> tuple[l
 COLLECTED = ("config.json", "progress.csv", "checkpoint.pt")
 
 
+def cached_evaluations(run_dir: str) -> tuple[dict, list]:
+    """evaluate.py's cached evaluations (eval_*.json) in a run folder, split by whether they were computed
+    from its checkpoint.pt as it is now: ({name: cached result}, [names of stale caches])."""
+    import evaluate
+
+    digest = evaluate.checkpoint_digest(os.path.join(run_dir, "checkpoint.pt"))
+    current, stale = {}, []
+    for name in sorted(n for n in os.listdir(run_dir) if fnmatch.fnmatch(n, "eval_*.json")):
+        with open(os.path.join(run_dir, name)) as fh:
+            cached = json.load(fh)
+        if evaluate.cache_matches(cached, digest):
+            current[name] = cached
+        else:
+            stale.append(name)
+    return current, stale
+
+
+def only_globs(only: str) -> list[str]:
+    """--only's comma-separated globs on run folder names."""
+    return [g.strip() for g in only.split(",") if g.strip()]
+
+
 def slim_run(run_dir: str) -> str:
     """Replace a run folder's checkpoint.pt by its policy-only form (train.policy_checkpoint: no optimiser or
     RNG state, about half the bytes) and re-key the cached evaluations that were computed from the full
@@ -178,13 +200,7 @@ def slim_run(run_dir: str) -> str:
     ckpt = train.load_checkpoint(path)
     if ckpt.get("policy_only"):
         return "already policy-only"
-    before, old_digest = os.path.getsize(path), evaluate.checkpoint_digest(path)
-    caches = {}
-    for name in sorted(n for n in os.listdir(run_dir) if fnmatch.fnmatch(n, "eval_*.json")):
-        with open(os.path.join(run_dir, name)) as fh:
-            cached = json.load(fh)
-        if evaluate.cache_matches(cached, old_digest):
-            caches[name] = cached
+    before, (caches, _) = os.path.getsize(path), cached_evaluations(run_dir)
     train.save_checkpoint(path, train.policy_checkpoint(ckpt))
     new_digest = evaluate.checkpoint_digest(path)
     for name, cached in caches.items():
@@ -200,16 +216,10 @@ def collect(run: Run, out: str, dest: str, episodes: int) -> str:
     done = episodes_done(src)
     if done < episodes:
         return f"not finished ({done:,} of {episodes:,} episodes): not collected"
-    import evaluate
-
     os.makedirs(dst, exist_ok=True)
     # evaluate.py's caches, those of this checkpoint only: one evaluated at 40k, before the run went on
     # to 100k, is stale and stays behind (an older copy of it in dst goes too)
-    digest = evaluate.checkpoint_digest(os.path.join(src, "checkpoint.pt"))
-    cached, stale = [], []
-    for name in sorted(n for n in os.listdir(src) if fnmatch.fnmatch(n, "eval_*.json")):
-        with open(os.path.join(src, name)) as fh:
-            (cached if evaluate.cache_matches(json.load(fh), digest) else stale).append(name)
+    cached, stale = cached_evaluations(src)
     for name in COLLECTED + tuple(cached):
         shutil.copy2(os.path.join(src, name), os.path.join(dst, name))
     for name in stale:
@@ -408,7 +418,7 @@ def main(argv=None) -> int:
         if not os.path.isdir(args.slim):
             parser.error(f"--slim {args.slim}: no such folder (give the folder that holds the run folders, e.g. results/runs)")
         folders = sorted(n for n in os.listdir(args.slim) if os.path.exists(os.path.join(args.slim, n, "checkpoint.pt")))
-        globs = [g.strip() for g in args.only.split(",") if g.strip()]
+        globs = only_globs(args.only)
         folders = [n for n in folders if not globs or any(fnmatch.fnmatchcase(n, g) for g in globs)]
         if not folders:
             parser.error(f"--slim {args.slim}: no run folder (with a checkpoint.pt) there"
@@ -441,7 +451,7 @@ def main(argv=None) -> int:
                 seen.add(run.name)
                 runs.append(run)
     if args.only:
-        globs = [g.strip() for g in args.only.split(",") if g.strip()]
+        globs = only_globs(args.only)
         # in the order of the globs, each glob's runs in table order
         unmatched = [g for g in globs if not any(fnmatch.fnmatchcase(run.name, g) for run in runs)]
         if unmatched:  # a typo in one glob must not quietly drop its runs
