@@ -13,7 +13,7 @@ What it does, top to bottom:
   3. writes under --results the paper's tables as Markdown and CSV, mean +/- std over seeds,
      each built from whatever runs exist and listing the cells that have none:
        table1_arrival.{md,csv}    Table I: arrival % per method and scenario
-       table2_scalability.{md,csv} Table II: collision % of IntNet and IC3Net, 2..10 CAVs
+       table2_scalability.{md,csv} Table II: collision % of IntNet and IC3Net, 2..10 CAVs, arrival % beside it
        table3_scheduler.{md,csv}  Table III: graph density and success, with/without scheduler (+ one row
                                   per price on links, --comm-cost, not in the paper)
        fig8_horizon.{md,csv}      Fig. 8: success vs prediction horizon H (lane merging)
@@ -321,7 +321,7 @@ def price_target(a: dict):
 def check_one_learner_per_cell(runs: list[dict], allow: bool = False) -> None:
     """Refuse a set of runs in which one table cell (scenario, method, CAVs, H, scheduler, env version,
     training channel) would average runs trained with different learner settings (TRAINING_FIELDS,
-    the optimizer and --table-v, e.g. a -lrlinear run beside constant-lr ones): run_key does not
+    the optimizer, --table-v and --init-from, e.g. a -lrlinear run beside constant-lr ones): run_key does not
     separate them, so the cell's mean would silently mix two experiments. Each setting belongs in
     its own --runs folder (one folder per learner setting), or is picked out with --only. allow
     (--mixed-learners): print the mix instead, for a folder that compares settings run by run."""
@@ -331,6 +331,7 @@ def check_one_learner_per_cell(runs: list[dict], allow: bool = False) -> None:
         cell = tuple((k, v) for k, v in key.items() if k != "seed")
         a = train.saved_args(run["config"]["args"])
         learner = tuple((f, getattr(a, f)) for f in TRAINING_FIELDS + ("optimizer", "table_v"))
+        learner += (("init_from", a.init_from is not None),)  # a curriculum's stage (--init-from) vs a random init
         cells.setdefault(cell, {}).setdefault(learner, []).append(run["name"])
     for cell, by_learner in cells.items():
         if len(by_learner) > 1:
@@ -1160,9 +1161,10 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
         for method in ("intnet", "ic3net"):
             runs = select(results, scenario="intersection", method=method, n_agents=n, horizon=2, scheduler=True)
             used += runs
-            stat = stat_row({"n_cavs": n, "method": method}, runs, "collision_rate")
-            row.append(stat_text(stat))
-            csv_rows.append(stat)
+            for metric in ("collision_rate", "arrival_rate"):  # a policy that stops never collides: arrival beside it
+                stat = stat_row({"n_cavs": n, "method": method}, runs, metric)
+                row.append(stat_text(stat))
+                csv_rows.append(stat)
             if not runs:
                 missing.append(f"{method}/n={n}")
         for name in ref_names:
@@ -1173,9 +1175,13 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
                 csv_rows.append(stat_row({"n_cavs": n, "method": name}, [ref], "arrival_rate"))
         rows.append(row)
     out.append(write_table(os.path.join(args.results, "table2_scalability"),
-                           f"Table II: test collision rate (%) vs agent count (intersection, {args.env_version})",
-                           ["Agent Count", "IntNet", "IC3Net"] + [REFERENCE_LABEL.get(n, n) for n in ref_names], rows, csv_rows,
+                           f"Table II: test collision rate (%) vs agent count (intersection, {args.env_version}), "
+                           "with the arrival rate beside it",
+                           ["Agent Count", "IntNet collision", "IntNet arrival", "IC3Net collision", "IC3Net arrival"]
+                           + [REFERENCE_LABEL.get(n, n) for n in ref_names], rows, csv_rows,
                            [common, budget_note(used), "missing runs: " + (", ".join(missing) or "none"),
+                            "arrival: % of test episodes in which every CAV arrived (the paper's Table II prints collision "
+                            "only; a policy that brakes and times out has few collisions and no arrivals)",
                             REFERENCE_NOTE + "; their cells read collision % (arrival %)"]))
 
     # Table III: IntNet in the intersection with and without the scheduler.

@@ -122,6 +122,12 @@ class Args:
     for non-default settings)"""
     resume: Optional[str] = None
     """run folder (or its checkpoint.pt) to continue exactly; --episodes may raise the budget"""
+    init_from: Optional[str] = None
+    """run folder (or its checkpoint.pt, policy-only ones too) whose weights start this run instead of a random
+    init: a curriculum, e.g. over the CAV count (the weights are shared by the CAVs and blind to their number,
+    so a 4-CAV policy fits an 8-CAV run). Only the weights carry over (the centralised critic's too, where both
+    runs have one); the optimiser, the counters, the lr schedule and the episode seeds start fresh. The model's
+    settings must match (method, horizon, scheduler, sizes). Not in the paper; run name suffix -init"""
     batch_size: int = 25
     """env steps per stream per update: each stream plays whole episodes until it has at least this many
     (16 streams x 25 = 400 per update; Table V's 200, per IC3Net/MAGIC process, with --table-v)"""
@@ -305,6 +311,8 @@ def parse_args(argv=None) -> tuple[Args, set]:
     if (args.comm_cost > 0 or args.comm_target is not None) and (args.method not in ("intnet", "magic") or args.no_scheduler):
         problems.append(f"--comm-cost/--comm-target price the links of a learned scheduler: IntNet or MAGIC without --no-scheduler, "
                         f"not --method {args.method}{' --no-scheduler' if args.no_scheduler else ''}")
+    if args.init_from is not None and args.resume is not None:
+        problems.append("--init-from starts a new run from another run's weights; --resume continues a run: give one of them")
     if args.algo == "ppo" and args.ppo_minibatches > args.streams:
         problems.append(f"--ppo-minibatches {args.ppo_minibatches} must not exceed --streams {args.streams} "
                         f"(each slice holds whole streams)")
@@ -759,6 +767,8 @@ def default_run_name(args: Args, default_n_cavs: int) -> str:
         variant += "-tablev"
     if args.lr_schedule != "constant":
         variant += f"-lr{args.lr_schedule}"
+    if args.init_from is not None:
+        variant += "-init"
     if args.algo != "a2c":
         variant += f"-{args.algo}"
     if args.gae_lambda != 1.0:
@@ -969,12 +979,16 @@ def open_run(args: Args, explicit: frozenset) -> tuple[Args, Optional[dict], str
         if not os.path.isfile(ckpt_file):
             raise RunError(f"--resume {args.resume}: no checkpoint.pt there (give a run folder or its checkpoint)")
         args, ckpt = resolve_resume(args, set(explicit))
+    if args.init_from is not None and not os.path.exists(args.init_from):
+        raise RunError(f"--init-from {args.init_from}: no such run folder or checkpoint")
     # Build one env first: a CAV count the scenario does not support fails here, before any work.
     probe = make_env(args.scenario, n_cavs=args.n_agents, version=args.env_version)
     agent0 = probe.possible_agents[0]
     dims = dict(obs_dim=int(probe.observation_space(agent0).shape[0]), n_actions=int(probe.action_space(agent0).n),
                 n_agents=len(probe.possible_agents))
     probe.close()
+    if ckpt is None and args.init_from is not None:
+        check_init_source(args, dims)
     if ckpt is not None:
         run_dir = os.path.dirname(os.path.abspath(args.resume)) if os.path.isfile(args.resume) else os.path.abspath(args.resume)
     else:
@@ -1012,11 +1026,43 @@ def build_learner(args: Args, dims: dict):
     return cfg, model, critic, optimizer
 
 
+INIT_FIELDS = ("enc_hid_size", "gat_num_heads", "gat_num_heads_out", "gat_hid_size", "gat_encoder_out_size",
+               "gat_encoder_num_heads", "obs_predictor_hid_size", "comm_passes", "gumbel_temperature", "horizon",
+               "use_scheduler")
+"""The model_config fields that shape (or, the Gumbel temperature, drive) the weights: --init-from needs them equal."""
+
+
+def check_init_source(args: Args, dims: dict) -> None:
+    """--init-from: the source must hold a model of this run's method with the same weight shapes (INIT_FIELDS,
+    observation size, action count); its CAV count, scenario and learner settings may differ. RunError otherwise."""
+    source = load_checkpoint(args.init_from)
+    if source.get("method") != args.method:
+        raise RunError(f"--init-from {args.init_from} holds a model of --method {source.get('method')}; this run "
+                       f"trains --method {args.method}: give a run of the same method")
+    want, have = dataclasses.asdict(model_config(args)), source.get("model_config", {})
+    differ = [f"{k} ({have.get(k)} there, {want[k]} here)" for k in INIT_FIELDS if have.get(k) != want[k]]
+    differ += [f"{k} ({source.get(k)} there, {dims[k]} here)" for k in ("obs_dim", "n_actions") if source.get(k) != dims[k]]
+    if differ:
+        raise RunError(f"--init-from {args.init_from}: its model differs from this run's in {', '.join(differ)}, so "
+                       f"its weights do not fit (match --horizon / --no-scheduler; a scenario with the same observation)")
+
+
+def init_weights(args: Args, model, critic) -> None:
+    """--init-from (checked by check_init_source): the source run's weights into the fresh model, and into the
+    centralised critic where the source has one, before the first update."""
+    source = load_checkpoint(args.init_from)
+    model.load_state_dict(source["model"])
+    if critic is not None and "critic" in source:
+        critic.load_state_dict(source["critic"])
+
+
 def restore(ckpt: Optional[dict], args: Args, model, critic, optimizer, envs) -> dict:
     """The run's progress counters: fresh, or the checkpoint's with its weights, optimiser state and RNG states
     restored; the B streams start at the episodes the counters say (exactly where a checkpoint left them)."""
     progress = dict(episodes=0, updates=0, env_steps=0, wall_s=0.0, episodes_started=0, stream_episodes=None,
                     lr_anchor=None, comm_lambda=args.comm_cost)
+    if ckpt is None and args.init_from is not None:  # a curriculum's next stage: weights only
+        init_weights(args, model, critic)
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         if critic is not None:

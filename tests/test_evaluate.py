@@ -64,7 +64,7 @@ def test_tables_and_figures_from_the_checkpoints(evaluated):
     assert reference.count("| Intersection |") == 7 and "| Highway |" not in reference
     table2 = (results / "table2_scalability.md").read_text()
     row4 = next(line for line in table2.splitlines() if line.startswith("| 4 |"))
-    assert row4.count("(n=1)") == 2  # IntNet and IC3Net at the default 4 CAVs
+    assert row4.count("(n=1)") == 4  # IntNet and IC3Net at the default 4 CAVs: collision and arrival each
     assert "intnet/n=6" in table2  # listed as missing
     with open(results / "runs.csv") as fh:
         rows = list(csv.DictReader(fh))
@@ -377,7 +377,7 @@ def test_tables_are_built_from_whatever_runs_exist(tmp_path):
     assert "| No Scheduler | 1.00 (n=1) | 3152 (n=1) | 1000 (n=1) | 70.0 [61.0, 78.0] (n=1) |" in table3  # density, bytes, success
     assert "missing runs: Scheduler" in table3
     table2 = (tmp_path / "table2_scalability.md").read_text()
-    assert "| 8 | - | 40.0 (n=1) |" in table2
+    assert "| 8 | - | - | 40.0 (n=1) | 60.0 [50.0, 69.0] (n=1) |" in table2  # IC3Net at 8 CAVs: collision, then arrival
 
 
 def test_late_training_arrival_weights_the_last_updates_by_their_episodes():

@@ -412,3 +412,26 @@ def test_linear_lr_schedule_goes_on_falling_when_a_resume_changes_the_budget(tmp
     done = [d] + [int(r["episodes"]) for r in resumed[:-1]]
     assert [float(r["lr"]) for r in resumed] == pytest.approx([lr0 * (1 - (e - d) / (48 - d)) for e in done])
     assert train.load_checkpoint(str(run))["progress"]["lr_anchor"] == pytest.approx([d, lr0])
+
+
+def test_init_from_starts_a_new_run_from_the_source_weights(short_run, tmp_path):
+    """--init-from (a curriculum over the CAV count): the 2-CAV run starts from the 4-CAV run's weights (an lr
+    of 1e-9 leaves them where they were), with fresh counters, and says where it came from; a source of another
+    method or shape, or --init-from beside --resume, is refused in one line before anything is written."""
+    result = run_train(*TINY, "--n-agents", "2", "--episodes", "1", "--lr", "1e-9", "--init-from", str(short_run),
+                       "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    run = tmp_path / "intersection__intnet-n2-init__0"
+    source, started = train.load_checkpoint(str(short_run)), train.load_checkpoint(str(run))
+    assert source["model"].keys() == started["model"].keys()
+    assert all(torch.allclose(source["model"][k], started["model"][k], atol=1e-6) for k in source["model"])
+    assert started["progress"]["updates"] == 1 and started["n_agents"] == 2
+    assert json.loads((run / "config.json").read_text())["args"]["init_from"] == str(short_run)
+    for flags, message in ((["--method", "nocomm"], "holds a model of --method intnet"),
+                           (["--horizon", "3"], "horizon (2 there, 3 here)"),
+                           (["--scenario", "merge"], "obs_dim")):
+        refused = run_train(*TINY, *flags, "--episodes", "1", "--init-from", str(short_run), "--out", str(tmp_path / "no"))
+        assert refused.returncode == 2 and message in refused.stderr and len(refused.stderr.strip().splitlines()) == 1
+        assert not (tmp_path / "no").exists()
+    refused = run_train("--resume", str(run), "--init-from", str(short_run))
+    assert refused.returncode == 2 and "give one of them" in refused.stderr
