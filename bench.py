@@ -375,16 +375,15 @@ def _profiled():
 
 def bench_profile(episodes: int, scenario: str, method: str, warm: int = 200) -> None:
     """Where the time of training goes: cProfile over `episodes` episodes of the real train.py (eager, one
-    torch thread, the project's defaults, the engine). The profiled run continues the committed 100k-episode
-    run results/runs/<scenario>__<method>__0 (a trained policy plays episodes of the lengths that training
-    spends most of its time on) when its checkpoint is resumable, else a fresh `warm`-episode run; a short
+    torch thread, the project's defaults, the engine). The profiled run starts from the weights of the committed
+    100k-episode run results/runs/<scenario>__<method>__0 (--init-from: a trained policy plays episodes of the
+    lengths that training spends most of its time on) when it exists, else continues a fresh `warm`-episode run; a short
     run before it in the same process keeps numba's and torch's start-up out of the profile. Prints each
     _profiled function's cumulative seconds and its share of the profiled wall time (cProfile counts a
     recursive function once). cProfile's overhead inflates Python-heavy rows: read the shares, not the seconds."""
     import cProfile
     import os
     import pstats
-    import shutil
     import tempfile
 
     import train
@@ -393,21 +392,21 @@ def bench_profile(episodes: int, scenario: str, method: str, warm: int = 200) ->
     committed = os.path.join("results", "runs", f"{scenario}__{method}__0")
     with tempfile.TemporaryDirectory() as tmp:
         train.main(base + ["--episodes", "20", "--out", tmp, "--run-name", "startup"])  # start-up, not profiled
-        if os.path.exists(os.path.join(committed, "checkpoint.pt")) and "optimizer" in train.load_checkpoint(committed):
-            shutil.copytree(committed, f"{tmp}/run")
-            source = f"{committed} (trained)"
+        if os.path.exists(os.path.join(committed, "checkpoint.pt")):  # its weights (policy-only is enough)
+            argv = base + ["--init-from", committed, "--episodes", str(episodes), "--out", tmp, "--run-name", "run"]
+            source = f"from the weights of {committed} (trained; --init-from)"
         else:
             train.main(base + ["--episodes", str(warm), "--out", tmp, "--run-name", "run"])
-            source = f"a fresh {warm}-episode run"
-        start_episodes = train.load_checkpoint(f"{tmp}/run")["episodes"]
+            start_episodes = train.load_checkpoint(f"{tmp}/run")["episodes"]
+            argv = ["--resume", f"{tmp}/run", "--episodes", str(start_episodes + episodes), "--learner-threads", "1"]
+            source = f"continuing a fresh {warm}-episode run"
         profile = cProfile.Profile()
         start = time.perf_counter()
-        profile.runcall(train.main, ["--resume", f"{tmp}/run", "--episodes", str(start_episodes + episodes),
-                                     "--learner-threads", "1"])
+        profile.runcall(train.main, argv)
         total = time.perf_counter() - start
         stats = pstats.Stats(profile).stats
     cumulative = {key: row[3] for key, row in stats.items()}  # (file, line, name) -> cumulative seconds
-    print(f"train.py {' '.join(base)}: {episodes} episodes continuing {source}, {total:.1f} s profiled (cProfile on)")
+    print(f"train.py {' '.join(base)}: {episodes} episodes {source}, {total:.1f} s profiled (cProfile on)")
     for label, code in _profiled():
         seconds = cumulative.get((code.co_filename, code.co_firstlineno, code.co_name))
         if seconds is not None:
