@@ -373,14 +373,17 @@ def _profiled():
     return [(label, inspect.unwrap(fn).__code__) for label, fn in rows]
 
 
-def bench_profile(episodes: int, scenario: str, method: str, warm: int = 200) -> None:
+def bench_profile(episodes: int, scenario: str, method: str, warm: int = 200, compiled: bool = False) -> None:
     """Where the time of training goes: cProfile over `episodes` episodes of the real train.py (eager, one
     torch thread, the project's defaults, the engine). The profiled run starts from the weights of the committed
     100k-episode run results/runs/<scenario>__<method>__0 (--init-from: a trained policy plays episodes of the
     lengths that training spends most of its time on) when it exists, else continues a fresh `warm`-episode run; a short
     run before it in the same process keeps numba's and torch's start-up out of the profile. Prints each
     _profiled function's cumulative seconds and its share of the profiled wall time (cProfile counts a
-    recursive function once). cProfile's overhead inflates Python-heavy rows: read the shares, not the seconds."""
+    recursive function once). cProfile's overhead inflates Python-heavy rows: read the shares, not the seconds.
+    compiled: train.py --compile (the start-up run compiles, so the profile holds no compile time); the parts
+    inside the compiled forward then have no rows of their own, and a last row sums the matrix products
+    (torch.mm, addmm, bmm: the arithmetic) wherever they ran, forward and backward."""
     import cProfile
     import os
     import pstats
@@ -389,6 +392,7 @@ def bench_profile(episodes: int, scenario: str, method: str, warm: int = 200) ->
     import train
 
     base = ["--scenario", scenario, "--method", method, "--learner-threads", "1", "--no-tensorboard"]
+    base += ["--compile"] if compiled else []
     committed = os.path.join("results", "runs", f"{scenario}__{method}__0")
     with tempfile.TemporaryDirectory() as tmp:
         train.main(base + ["--episodes", "20", "--out", tmp, "--run-name", "startup"])  # start-up, not profiled
@@ -399,6 +403,7 @@ def bench_profile(episodes: int, scenario: str, method: str, warm: int = 200) ->
             train.main(base + ["--episodes", str(warm), "--out", tmp, "--run-name", "run"])
             start_episodes = train.load_checkpoint(f"{tmp}/run")["episodes"]
             argv = ["--resume", f"{tmp}/run", "--episodes", str(start_episodes + episodes), "--learner-threads", "1"]
+            argv += ["--compile"] if compiled else []
             source = f"continuing a fresh {warm}-episode run"
         profile = cProfile.Profile()
         start = time.perf_counter()
@@ -411,6 +416,10 @@ def bench_profile(episodes: int, scenario: str, method: str, warm: int = 200) ->
         seconds = cumulative.get((code.co_filename, code.co_firstlineno, code.co_name))
         if seconds is not None:
             print(f"  {label:<40} {seconds:7.2f} s  {100 * seconds / total:5.1f}%")
+    if compiled:  # inductor calls the matrix products from Python, so cProfile sees them (eager: from C++, unseen)
+        products = sum(t for (_, _, name), t in cumulative.items()
+                       if name in ("<built-in method torch.mm>", "<built-in method torch.addmm>", "<built-in method torch.bmm>"))
+        print(f"  {'matrix products (mm, addmm, bmm), all':<40} {products:7.2f} s  {100 * products / total:5.1f}%")
 
 
 def main() -> None:
@@ -422,6 +431,7 @@ def main() -> None:
                         "per variant (compile), episodes per scenario and policy (parity, default 200)")
     parser.add_argument("--scenario", default="merge", help="scenario of compile (default: merge)")
     parser.add_argument("--method", default="intnet", help="method of compile (default: intnet)")
+    parser.add_argument("--compile", action="store_true", help="profile: train with --compile (torch.compile)")
     args = parser.parse_args()
     if args.repeats < 1 or args.steps < 1 or args.episodes < 1:
         parser.error("--repeats, --steps and --episodes must be positive integers")
@@ -436,7 +446,7 @@ def main() -> None:
     elif args.what == "compile":
         bench_compile(args.episodes, args.scenario, args.method)
     elif args.what == "profile":
-        bench_profile(args.episodes if "--episodes" in sys.argv else 400, args.scenario, args.method)
+        bench_profile(args.episodes if "--episodes" in sys.argv else 400, args.scenario, args.method, compiled=args.compile)
     elif args.what == "engine":
         bench_engine(args.steps, args.repeats)
     elif args.what == "parity":
