@@ -979,8 +979,10 @@ def open_run(args: Args, explicit: frozenset) -> tuple[Args, Optional[dict], str
         if not os.path.isfile(ckpt_file):
             raise RunError(f"--resume {args.resume}: no checkpoint.pt there (give a run folder or its checkpoint)")
         args, ckpt = resolve_resume(args, set(explicit))
-    if args.init_from is not None and not os.path.exists(args.init_from):
-        raise RunError(f"--init-from {args.init_from}: no such run folder or checkpoint")
+    if args.init_from is not None:
+        init_file = os.path.join(args.init_from, "checkpoint.pt") if os.path.isdir(args.init_from) else args.init_from
+        if not os.path.isfile(init_file):
+            raise RunError(f"--init-from {args.init_from}: no checkpoint.pt there (give a run folder or its checkpoint)")
     # Build one env first: a CAV count the scenario does not support fails here, before any work.
     probe = make_env(args.scenario, n_cavs=args.n_agents, version=args.env_version)
     agent0 = probe.possible_agents[0]

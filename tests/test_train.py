@@ -435,3 +435,5 @@ def test_init_from_starts_a_new_run_from_the_source_weights(short_run, tmp_path)
         assert not (tmp_path / "no").exists()
     refused = run_train("--resume", str(run), "--init-from", str(short_run))
     assert refused.returncode == 2 and "give one of them" in refused.stderr
+    refused = run_train(*TINY, "--episodes", "1", "--init-from", str(tmp_path), "--out", str(tmp_path / "no"))
+    assert refused.returncode == 2 and "no checkpoint.pt there" in refused.stderr and not (tmp_path / "no").exists()
