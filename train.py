@@ -818,10 +818,14 @@ class DamagedRun(ValueError):
     """A run folder whose checkpoint.pt or config.json cannot be read; the message says which file and what to do."""
 
 
+def checkpoint_file(path: str) -> str:
+    """A run folder's checkpoint.pt, or `path` itself when it names the file (--resume, --init-from, evaluation)."""
+    return os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path
+
+
 def load_checkpoint(path: str) -> dict:
     """A run's checkpoint.pt (given the file or its run folder); DamagedRun (one line) if it cannot be read."""
-    if os.path.isdir(path):
-        path = os.path.join(path, "checkpoint.pt")
+    path = checkpoint_file(path)
     try:
         # weights_only=False: the checkpoint holds RNG states and the config (our own file, trusted)
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
@@ -968,29 +972,26 @@ class RunError(ValueError):
     """A run that cannot start (a bad --resume, an unsupported CAV count, a folder that holds a run): one line."""
 
 
-def open_run(args: Args, explicit: frozenset) -> tuple[Args, Optional[dict], str, dict]:
-    """Resolve --resume, check the scenario with one env, pick and create the run folder.
-    -> (args, checkpoint or None, run folder, dims {obs_dim, n_actions, n_agents}); RunError (one line) otherwise."""
+def open_run(args: Args, explicit: frozenset) -> tuple[Args, Optional[dict], Optional[dict], str, dict]:
+    """Resolve --resume and --init-from, check the scenario with one env, pick and create the run folder.
+    -> (args, checkpoint to resume or None, checkpoint whose weights start the run (--init-from) or None, run folder,
+    dims {obs_dim, n_actions, n_agents}); RunError (one line) otherwise."""
     import env as env_module
 
     ckpt = None
     if args.resume is not None:
-        ckpt_file = os.path.join(args.resume, "checkpoint.pt") if os.path.isdir(args.resume) else args.resume
-        if not os.path.isfile(ckpt_file):
+        if not os.path.isfile(checkpoint_file(args.resume)):
             raise RunError(f"--resume {args.resume}: no checkpoint.pt there (give a run folder or its checkpoint)")
         args, ckpt = resolve_resume(args, set(explicit))
-    if args.init_from is not None:
-        init_file = os.path.join(args.init_from, "checkpoint.pt") if os.path.isdir(args.init_from) else args.init_from
-        if not os.path.isfile(init_file):
-            raise RunError(f"--init-from {args.init_from}: no checkpoint.pt there (give a run folder or its checkpoint)")
+    if args.init_from is not None and not os.path.isfile(checkpoint_file(args.init_from)):
+        raise RunError(f"--init-from {args.init_from}: no checkpoint.pt there (give a run folder or its checkpoint)")
     # Build one env first: a CAV count the scenario does not support fails here, before any work.
     probe = make_env(args.scenario, n_cavs=args.n_agents, version=args.env_version)
     agent0 = probe.possible_agents[0]
     dims = dict(obs_dim=int(probe.observation_space(agent0).shape[0]), n_actions=int(probe.action_space(agent0).n),
                 n_agents=len(probe.possible_agents))
     probe.close()
-    if ckpt is None and args.init_from is not None:
-        check_init_source(args, dims)
+    init = check_init_source(args, dims) if ckpt is None and args.init_from is not None else None
     if ckpt is not None:
         run_dir = os.path.dirname(os.path.abspath(args.resume)) if os.path.isfile(args.resume) else os.path.abspath(args.resume)
     else:
@@ -999,7 +1000,7 @@ def open_run(args: Args, explicit: frozenset) -> tuple[Args, Optional[dict], str
     if ckpt is None and os.path.exists(os.path.join(run_dir, "checkpoint.pt")):
         raise RunError(f"{run_dir} already holds a run; continue it with --resume {run_dir}, or pick another --run-name/--out")
     os.makedirs(run_dir, exist_ok=True)
-    return args, ckpt, run_dir, dims
+    return args, ckpt, init, run_dir, dims
 
 
 def build_learner(args: Args, dims: dict):
@@ -1034,9 +1035,10 @@ INIT_FIELDS = ("enc_hid_size", "gat_num_heads", "gat_num_heads_out", "gat_hid_si
 """The model_config fields that shape (or, the Gumbel temperature, drive) the weights: --init-from needs them equal."""
 
 
-def check_init_source(args: Args, dims: dict) -> None:
+def check_init_source(args: Args, dims: dict) -> dict:
     """--init-from: the source must hold a model of this run's method with the same weight shapes (INIT_FIELDS,
-    observation size, action count); its CAV count, scenario and learner settings may differ. RunError otherwise."""
+    observation size, action count); its CAV count, scenario and learner settings may differ.
+    -> the source checkpoint; RunError otherwise."""
     source = load_checkpoint(args.init_from)
     if source.get("method") != args.method:
         raise RunError(f"--init-from {args.init_from} holds a model of --method {source.get('method')}; this run "
@@ -1047,24 +1049,19 @@ def check_init_source(args: Args, dims: dict) -> None:
     if differ:
         raise RunError(f"--init-from {args.init_from}: its model differs from this run's in {', '.join(differ)}, so "
                        f"its weights do not fit (match --horizon / --no-scheduler; a scenario with the same observation)")
+    return source
 
 
-def init_weights(args: Args, model, critic) -> None:
-    """--init-from (checked by check_init_source): the source run's weights into the fresh model, and into the
-    centralised critic where the source has one, before the first update."""
-    source = load_checkpoint(args.init_from)
-    model.load_state_dict(source["model"])
-    if critic is not None and "critic" in source:
-        critic.load_state_dict(source["critic"])
-
-
-def restore(ckpt: Optional[dict], args: Args, model, critic, optimizer, envs) -> dict:
+def restore(ckpt: Optional[dict], init: Optional[dict], args: Args, model, critic, optimizer, envs) -> dict:
     """The run's progress counters: fresh, or the checkpoint's with its weights, optimiser state and RNG states
-    restored; the B streams start at the episodes the counters say (exactly where a checkpoint left them)."""
+    restored; the B streams start at the episodes the counters say (exactly where a checkpoint left them).
+    init (--init-from, a fresh run only): the weights that start the run, the centralised critic's where it has one."""
     progress = dict(episodes=0, updates=0, env_steps=0, wall_s=0.0, episodes_started=0, stream_episodes=None,
                     lr_anchor=None, comm_lambda=args.comm_cost)
-    if ckpt is None and args.init_from is not None:  # a curriculum's next stage: weights only
-        init_weights(args, model, critic)
+    if init is not None:  # a curriculum's next stage: weights only (check_init_source checked they fit)
+        model.load_state_dict(init["model"])
+        if critic is not None and "critic" in init:
+            critic.load_state_dict(init["critic"])
     if ckpt is not None:
         model.load_state_dict(ckpt["model"])
         if critic is not None:
@@ -1136,7 +1133,7 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
     from tqdm import tqdm
 
     try:
-        args, ckpt, run_dir, dims = open_run(args, explicit)
+        args, ckpt, init, run_dir, dims = open_run(args, explicit)
     except ValueError as err:  # RunError, DamagedRun, a --resume conflict, an unsupported CAV count
         print(f"train.py: error: {err}", file=sys.stderr)
         return EXIT_BAD_ARGS
@@ -1155,7 +1152,7 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
             print("train.py: compiling the engine (numba), once per machine, about 35 s; later runs start in seconds",
                   file=sys.stderr, flush=True)
     envs = make_envs(args)  # the B streams; every update starts each one at a fresh episode
-    progress = restore(ckpt, args, model, critic, optimizer, envs)
+    progress = restore(ckpt, init, args, model, critic, optimizer, envs)
     config = {"args": dataclasses.asdict(args), "model_config": dataclasses.asdict(cfg), **dims,
               "model_class": ".".join(METHODS[args.method]), "reward_type": reward_type, "torch": torch.__version__}
     csv_path, tb = open_logs(run_dir, args, config, ckpt is not None, progress)
