@@ -882,8 +882,8 @@ def lidar(S, I, b, observer, ego_frame, out):
 # Scenario scalars Q[:] (float), set once per engine.
 (Q_CODE, Q_SPEED_HI, Q_LANES, Q_EXIT_DISTANCE, Q_MERGE_X, Q_MERGE_ROAD, Q_MERGE_LANE, Q_W_SPEED,
  Q_W_COL, Q_W_ARR, Q_W_MERGE, Q_R_LO, Q_R_HI, Q_S_LO, Q_S_HI, Q_V2, Q_MAX_STEPS, Q_EGO,
- Q_COMM_RANGE) = range(19)
-N_Q = 19
+ Q_COMM_RANGE, Q_OBS_TARGET, Q_OBS_SPEED_SCALED) = range(21)
+N_Q = 21
 
 
 @njit(**JIT)
@@ -973,12 +973,16 @@ def step_reward(LP, LI, Q, S, I, b, slot):
 @njit(**JIT)
 def observe(LP, LI, Q, RAMP, S, I, b, k, slot, remaining, start_remaining, turn, obs, scan):
     """env.py MultiAgentLidarObservation.observe for CAV k: LiDAR / 80, ego features, scenario
-    features, clipped to [-2, 2] (observation_layout)."""
+    features (+ the target speed with observation_variant "target-speed"), clipped to [-2, 2]
+    (observation_layout)."""
     lidar(S, I, b, slot, Q[Q_EGO] > 0, scan)
     cells = scan.shape[0]
     for c in range(cells):
         obs[b, k, c] = scan[c, 0] / LIDAR_RANGE
-        obs[b, k, cells + c] = scan[c, 1] / LIDAR_RANGE
+        if Q[Q_OBS_SPEED_SCALED] > 0:  # the "speed-scaled" deviation: / max speed, 0 where nothing is hit
+            obs[b, k, cells + c] = scan[c, 1] / Q[Q_SPEED_HI] if scan[c, 0] < LIDAR_RANGE else 0.0
+        else:
+            obs[b, k, cells + c] = scan[c, 1] / LIDAR_RANGE
     f = 2 * cells
     obs[b, k, f] = S[b, slot, SPEED] / Q[Q_SPEED_HI]
     obs[b, k, f + 1] = np.cos(S[b, slot, HEADING])
@@ -993,6 +997,8 @@ def observe(LP, LI, Q, RAMP, S, I, b, k, slot, remaining, start_remaining, turn,
             obs[b, k, f + 4 + t] = 1.0 if turn == t + 1 else 0.0
     else:
         obs[b, k, f + 4] = 1.0 if RAMP[lane] else 0.0
+    if Q[Q_OBS_TARGET] > 0:  # the "target-speed" deviation: the last entry
+        obs[b, k, obs.shape[2] - 1] = S[b, slot, TARGET_SPEED] / Q[Q_SPEED_HI]
     for c in range(obs.shape[2]):
         obs[b, k, c] = min(max(obs[b, k, c], -2.0), 2.0)
 
@@ -1403,7 +1409,7 @@ class BatchedScenario(_EnvBatch):
         self.config = dict(core.config)
         self.n_agents = self.config["n_cavs"]
         self.n_hdvs = self.config["n_hdvs"]
-        self.obs_dim = len(reference.observation_layout(scenario))
+        self.obs_dim = len(reference.observation_layout(scenario, self.config["observation_variant"]))
         self.LP, self.LI, self.RI, self.NODE_OUT, self.lane_ids, self.roads = _network_tables(core.road.network, core.road)
         self.objects = [o for o in core.road.objects]
         self.n_slots = self.n_agents + self.n_hdvs + len(self.objects)
@@ -1463,6 +1469,8 @@ class BatchedScenario(_EnvBatch):
         Q[Q_MAX_STEPS] = cfg["max_steps"]
         Q[Q_EGO] = cfg["lidar_frame"] == "ego"
         Q[Q_COMM_RANGE] = cfg["comm_range"]
+        Q[Q_OBS_TARGET] = "target-speed" in cfg["observation_variant"]
+        Q[Q_OBS_SPEED_SCALED] = "speed-scaled" in cfg["observation_variant"]
         if self.scenario == "intersection":
             Q[Q_EXIT_DISTANCE] = core.exit_distance
         if self.scenario == "merge":
@@ -1775,7 +1783,7 @@ def compare_episode(scenario: str, seed: int, policy, engine: "BatchedScenario |
             a = agents[i]
             gap = np.abs(o[a] - res.final_obs[0, i])
             if gap.max() > obs_tolerance:
-                name = reference.observation_layout(scenario)[int(np.argmax(gap))]
+                name = reference.observation_layout(scenario, overrides.get("observation_variant", "paper"))[int(np.argmax(gap))]
                 return fail("obs", f"{a}: {name} differs by {gap.max():.3g}")
             if abs(r[a] - res.rewards[0, i]) > reward_tolerance:
                 return fail("reward", f"{a}: env.py {r[a]:.9f}, engine {res.rewards[0, i]:.9f}")
@@ -1813,8 +1821,8 @@ class EnvPyBatch(_EnvBatch):
         self.scenario = scenario
         self.agents = list(self.envs[0].possible_agents)
         self.n_agents = len(self.agents)
-        self.obs_dim = len(reference.observation_layout(scenario))
         self.config = dict(self.envs[0].core.config)
+        self.obs_dim = len(reference.observation_layout(scenario, self.config["observation_variant"]))
         B, N = self.n_envs, self.n_agents
         self.obs = np.zeros((B, N, self.obs_dim), dtype=np.float32)
         self.active = np.zeros((B, N), dtype=np.bool_)

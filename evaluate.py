@@ -321,7 +321,7 @@ def price_target(a: dict):
 def check_one_learner_per_cell(runs: list[dict], allow: bool = False) -> None:
     """Refuse a set of runs in which one table cell (scenario, method, CAVs, H, scheduler, env version,
     training channel) would average runs trained with different learner settings (TRAINING_FIELDS,
-    the optimizer, --table-v and --init-from, e.g. a -lrlinear run beside constant-lr ones): run_key does not
+    the optimizer, --table-v, --init-from and --observation, e.g. a -lrlinear run beside constant-lr ones): run_key does not
     separate them, so the cell's mean would silently mix two experiments. Each setting belongs in
     its own --runs folder (one folder per learner setting), or is picked out with --only. allow
     (--mixed-learners): print the mix instead, for a folder that compares settings run by run."""
@@ -332,6 +332,7 @@ def check_one_learner_per_cell(runs: list[dict], allow: bool = False) -> None:
         a = train.saved_args(run["config"]["args"])
         learner = tuple((f, getattr(a, f)) for f in TRAINING_FIELDS + ("optimizer", "table_v"))
         learner += (("init_from", a.init_from is not None),)  # a curriculum's stage (--init-from) vs a random init
+        learner += (("observation", a.observation),)  # an observation deviation vs the paper's
         cells.setdefault(cell, {}).setdefault(learner, []).append(run["name"])
     for cell, by_learner in cells.items():
         if len(by_learner) > 1:
@@ -461,7 +462,8 @@ def build_env_and_model(method: str, env_spec: dict, cfg_dict: dict, state_dict:
     import intnet
 
     env = train.make_env(env_spec["scenario"], n_cavs=env_spec.get("n_cavs"), render_mode=env_spec.get("render_mode"),
-                   version=env_spec.get("version", "v2"), backend=env_spec.get("backend", "highway-env"))
+                   version=env_spec.get("version", "v2"), backend=env_spec.get("backend", "highway-env"),
+                   observation_variant=env_spec.get("observation_variant", "paper"))
     agent = env.possible_agents[0]
     model = train.build_model(method, env.observation_space(agent).shape[0], env.action_space(agent).n, intnet.IntNetConfig(**cfg_dict))
     if state_dict is not None:

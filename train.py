@@ -80,6 +80,7 @@ CRITICS = ("shared", "central")  # learner.CRITICS
 LR_SCHEDULES = ("constant", "linear")
 CHANNEL_MODELS = ("independent", "gilbert")  # channel.CHANNEL_MODELS (not imported here: keeps --help light)
 ENV_VERSIONS = ("v2", "v1")  # env.VERSIONS (not imported here: env.py pulls in highway-env)
+OBSERVATIONS = ("paper", "target-speed", "speed-scaled", "target-speed+speed-scaled")  # env.OBSERVATIONS
 EVAL_SEED_OFFSET = 10**9
 """Evaluation episode i uses env seed EVAL_SEED_OFFSET + i; training env seeds are < 10**9."""
 ACTION_NAMES = tuple(ACTIONS)  # env.py's meta-actions 0..4, in index order (actions.ACTIONS)
@@ -115,10 +116,15 @@ class Args:
     env_version: str = "v2"
     """scenario definition of env.py: v2 (highway-env's rewards, arrival that pays, a solvable
     intersection) | v1 (the first definition: the raw reward, kept so that runs trained with it can be re-evaluated)"""
+    observation: str = "paper"
+    """observation vector (env.OBSERVATIONS): paper (the paper's LiDAR + ego features) | target-speed (+ the
+    target speed that FASTER/SLOWER set) | speed-scaled (LiDAR relative speeds / max speed instead of / 80) |
+    target-speed+speed-scaled. Not paper: documented deviations that ask whether the policy can tell when it
+    must brake (docs/coordination.md); run name suffix -o<observation>"""
     n_agents: Optional[int] = None
     """number of CAVs (default: the scenario's, Table IV; Table II uses 2..10 in the intersection)"""
     out: str = "runs"
-    """parent folder of the run folder <out>/<scenario>__<method>[-n<N>][-H<h>][-nosched][-r<reward>][-tablev][-lrlinear][-ppo][-gae<L>][-central][-cc<LAMBDA>]__<seed>/ (suffixes only
+    """parent folder of the run folder <out>/<scenario>__<method>[-n<N>][-H<h>][-nosched][-r<reward>][-o<observation>][-tablev][-lrlinear][-ppo][-gae<L>][-central][-cc<LAMBDA>]__<seed>/ (suffixes only
     for non-default settings)"""
     resume: Optional[str] = None
     """run folder (or its checkpoint.pt) to continue exactly; --episodes may raise the budget"""
@@ -268,7 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=f"Training episode k uses the env seed drawn from SeedSequence([seed, k]) (env seeds "
         f"< 10**9); evaluate.py uses env seeds >= {EVAL_SEED_OFFSET}, so the two never overlap.",
         choices={"scenario": SCENARIO_NAMES, "method": tuple(METHODS), "horizon": tuple(HORIZONS), "optimizer": OPTIMIZERS, "reward": REWARDS, "lr_schedule": LR_SCHEDULES,
-                 "env_version": ENV_VERSIONS, "channel_model": CHANNEL_MODELS, "backend": BACKENDS,
+                 "env_version": ENV_VERSIONS, "observation": OBSERVATIONS, "channel_model": CHANNEL_MODELS, "backend": BACKENDS,
                  "algo": ALGOS, "critic": CRITICS},
     )
 
@@ -362,10 +368,14 @@ def build_model(method: str, obs_dim: int, n_actions: int, cfg):
 
 
 def env_kwargs(args: Args) -> dict:
-    return dict(scenario=args.scenario, n_cavs=args.n_agents, version=args.env_version)
+    spec = dict(scenario=args.scenario, n_cavs=args.n_agents, version=args.env_version)
+    if args.observation != "paper":  # only then: runs saved before the field existed keep the same spec
+        spec["observation_variant"] = args.observation
+    return spec
 
 
-def make_env(scenario: str, n_cavs=None, render_mode=None, version="v2", backend="highway-env"):
+def make_env(scenario: str, n_cavs=None, render_mode=None, version="v2", backend="highway-env",
+             observation_variant="paper"):
     """One env with env.py's PettingZoo interface: env.py itself (highway-env, the reference), or
     engine.EngineParallelEnv (the same episodes on the compiled engine; no rendering)."""
     if backend == "engine":
@@ -373,12 +383,13 @@ def make_env(scenario: str, n_cavs=None, render_mode=None, version="v2", backend
 
         if render_mode is not None:
             raise ValueError("rendering needs the highway-env backend (env.py)")
-        return engine.EngineParallelEnv(scenario, n_cavs=n_cavs, version=version)
+        return engine.EngineParallelEnv(scenario, n_cavs=n_cavs, version=version, observation_variant=observation_variant)
     if backend != "highway-env":
         raise ValueError(f"unknown backend {backend!r}; valid: {list(BACKENDS)}")
     import env as env_module
 
-    return env_module.make_env(scenario, n_cavs=n_cavs, render_mode=render_mode, version=version)
+    return env_module.make_env(scenario, n_cavs=n_cavs, render_mode=render_mode, version=version,
+                               observation_variant=observation_variant)
 
 
 TABLE_V_SETTINGS = dict(lr=1e-4, batch_size=200, advantage_norm=False, entropy_coeff=0.0)
@@ -763,6 +774,8 @@ def default_run_name(args: Args, default_n_cavs: int) -> str:
         variant += "-nosched"
     if args.reward != "method":
         variant += f"-r{args.reward}"
+    if args.observation != "paper":
+        variant += f"-o{args.observation}"
     if args.table_v:
         variant += "-tablev"
     if args.lr_schedule != "constant":
@@ -986,7 +999,7 @@ def open_run(args: Args, explicit: frozenset) -> tuple[Args, Optional[dict], Opt
     if args.init_from is not None and not os.path.isfile(checkpoint_file(args.init_from)):
         raise RunError(f"--init-from {args.init_from}: no checkpoint.pt there (give a run folder or its checkpoint)")
     # Build one env first: a CAV count the scenario does not support fails here, before any work.
-    probe = make_env(args.scenario, n_cavs=args.n_agents, version=args.env_version)
+    probe = make_env(args.scenario, n_cavs=args.n_agents, version=args.env_version, observation_variant=args.observation)
     agent0 = probe.possible_agents[0]
     dims = dict(obs_dim=int(probe.observation_space(agent0).shape[0]), n_actions=int(probe.action_space(agent0).n),
                 n_agents=len(probe.possible_agents))

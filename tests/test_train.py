@@ -5,6 +5,7 @@ an update is about two episodes per stream and a whole run takes seconds.
 """
 
 import csv
+import dataclasses
 import json
 import os
 import signal
@@ -429,7 +430,7 @@ def test_init_from_starts_a_new_run_from_the_source_weights(short_run, tmp_path)
     assert json.loads((run / "config.json").read_text())["args"]["init_from"] == str(short_run)
     for flags, message in ((["--method", "nocomm"], "holds a model of --method intnet"),
                            (["--horizon", "3"], "horizon (2 there, 3 here)"),
-                           (["--scenario", "merge"], "obs_dim")):
+                           (["--scenario", "merge"], "obs_dim"), (["--observation", "target-speed"], "obs_dim")):
         refused = run_train(*TINY, *flags, "--episodes", "1", "--init-from", str(short_run), "--out", str(tmp_path / "no"))
         assert refused.returncode == 2 and message in refused.stderr and len(refused.stderr.strip().splitlines()) == 1
         assert not (tmp_path / "no").exists()
@@ -437,3 +438,21 @@ def test_init_from_starts_a_new_run_from_the_source_weights(short_run, tmp_path)
     assert refused.returncode == 2 and "give one of them" in refused.stderr
     refused = run_train(*TINY, "--episodes", "1", "--init-from", str(tmp_path), "--out", str(tmp_path / "no"))
     assert refused.returncode == 2 and "no checkpoint.pt there" in refused.stderr and not (tmp_path / "no").exists()
+
+
+def test_an_observation_deviation_is_named_and_evaluated_on_its_own_observation():
+    """--observation: the run name says it (-o<variant>), the paper's runs keep their env spec, and a
+    saved run's spec (what evaluate.py rebuilds the env from) builds the variant's observation, which
+    the model's input layer was sized for."""
+    import evaluate
+    import intnet
+
+    paper = train.Args(scenario="intersection", method="nocomm")
+    variant = train.Args(scenario="intersection", method="nocomm", observation="target-speed")
+    assert "observation_variant" not in train.env_kwargs(paper)
+    assert train.default_run_name(variant, 4) == "intersection__nocomm-otarget-speed__0"
+    saved = train.saved_args(json.loads(json.dumps(dataclasses.asdict(variant))))
+    spec = {**train.env_kwargs(saved), "backend": "engine"}
+    env, model = evaluate.build_env_and_model("nocomm", spec, dataclasses.asdict(intnet.IntNetConfig()))
+    obs, _ = env.reset(seed=0)
+    assert obs["cav_0"].shape == (136,) and model.encoder.embed.in_features == 136
