@@ -45,6 +45,7 @@ import os
 from dataclasses import dataclass, field
 
 import numpy as np
+import gymnasium
 from gymnasium.utils import seeding
 from numba import njit
 
@@ -70,6 +71,27 @@ VEHICLE_LENGTH = AbstractLane.VEHICLE_LENGTH  # lane ends/starts are padded by t
 LIDAR_RAYS, LIDAR_RANGE = reference.LIDAR_RAYS, reference.LIDAR_RANGE
 ACTIONS = {0: "LANE_LEFT", 1: "IDLE", 2: "LANE_RIGHT", 3: "FASTER", 4: "SLOWER"}
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
+
+# The observation: env.py's (the paper's, "paper") or one of two documented deviations that ask whether
+# the policy can tell when it must brake (docs/coordination.md). They exist on the engine only: env.py,
+# the reference, keeps the paper's observation, and the deviations are checked against the engine's own
+# paper observation and state (tests/test_engine.py).
+OBSERVATIONS = {
+    "paper": "env.py's observation: LiDAR distances and relative speeds / 80, ego and scenario features",
+    "target-speed": "+ a last entry: the target speed that FASTER/SLOWER set and IDLE keeps, / max speed "
+                    "(the paper's vector holds the speed only)",
+    "speed-scaled": "LiDAR relative speeds / max speed instead of / 80 (at the intersection / 80 leaves them "
+                    "within about +-0.22), 0 on rays that hit nothing",
+    "target-speed+speed-scaled": "both",
+}
+
+
+def observation_layout(scenario: str, observation_variant: str = "paper") -> list[str]:
+    """Names of the engine's observation entries: env.observation_layout (+ "target_speed")."""
+    if observation_variant not in OBSERVATIONS:
+        raise ValueError(f"unknown observation_variant {observation_variant!r}; valid: {sorted(OBSERVATIONS)}")
+    extra = ["target_speed"] if "target-speed" in observation_variant else []
+    return reference.observation_layout(scenario) + extra
 
 # float state S[b, slot, :]
 X, Y, HEADING, SPEED, TARGET_SPEED, STEERING, ACCELERATION, IMPACT_X, IMPACT_Y = range(9)
@@ -973,8 +995,8 @@ def step_reward(LP, LI, Q, S, I, b, slot):
 @njit(**JIT)
 def observe(LP, LI, Q, RAMP, S, I, b, k, slot, remaining, start_remaining, turn, obs, scan):
     """env.py MultiAgentLidarObservation.observe for CAV k: LiDAR / 80, ego features, scenario
-    features (+ the target speed with observation_variant "target-speed"), clipped to [-2, 2]
-    (observation_layout)."""
+    features (OBSERVATIONS: with "speed-scaled" relative speeds / max speed, with "target-speed" the
+    target speed last), clipped to [-2, 2] (observation_layout)."""
     lidar(S, I, b, slot, Q[Q_EGO] > 0, scan)
     cells = scan.shape[0]
     for c in range(cells):
@@ -1397,8 +1419,10 @@ class BatchedScenario(_EnvBatch):
     SeedSequence([seed, k]); `reset(seeds=...)` sets the first ones explicitly.
     """
 
-    def __init__(self, scenario: str, n_envs: int, seed: int | None = 0, episode_seed=None, **overrides):
+    def __init__(self, scenario: str, n_envs: int, seed: int | None = 0, episode_seed=None,
+                 observation_variant: str = "paper", **overrides):
         self._init_batch(n_envs, seed, episode_seed)
+        self.observation_variant = observation_variant
         if "render_mode" in overrides or "seed" in overrides:
             raise ValueError("the engine does not render and takes its seed as `seed`; use env.make_env for rendering")
         template = reference.make_env(scenario, **overrides)  # validates scenario and overrides
@@ -1409,7 +1433,7 @@ class BatchedScenario(_EnvBatch):
         self.config = dict(core.config)
         self.n_agents = self.config["n_cavs"]
         self.n_hdvs = self.config["n_hdvs"]
-        self.obs_dim = len(reference.observation_layout(scenario, self.config["observation_variant"]))
+        self.obs_dim = len(observation_layout(scenario, observation_variant))  # validates the variant
         self.LP, self.LI, self.RI, self.NODE_OUT, self.lane_ids, self.roads = _network_tables(core.road.network, core.road)
         self.objects = [o for o in core.road.objects]
         self.n_slots = self.n_agents + self.n_hdvs + len(self.objects)
@@ -1469,8 +1493,8 @@ class BatchedScenario(_EnvBatch):
         Q[Q_MAX_STEPS] = cfg["max_steps"]
         Q[Q_EGO] = cfg["lidar_frame"] == "ego"
         Q[Q_COMM_RANGE] = cfg["comm_range"]
-        Q[Q_OBS_TARGET] = "target-speed" in cfg["observation_variant"]
-        Q[Q_OBS_SPEED_SCALED] = "speed-scaled" in cfg["observation_variant"]
+        Q[Q_OBS_TARGET] = "target-speed" in self.observation_variant
+        Q[Q_OBS_SPEED_SCALED] = "speed-scaled" in self.observation_variant
         if self.scenario == "intersection":
             Q[Q_EXIT_DISTANCE] = core.exit_distance
         if self.scenario == "merge":
@@ -1783,7 +1807,7 @@ def compare_episode(scenario: str, seed: int, policy, engine: "BatchedScenario |
             a = agents[i]
             gap = np.abs(o[a] - res.final_obs[0, i])
             if gap.max() > obs_tolerance:
-                name = reference.observation_layout(scenario, overrides.get("observation_variant", "paper"))[int(np.argmax(gap))]
+                name = reference.observation_layout(scenario)[int(np.argmax(gap))]
                 return fail("obs", f"{a}: {name} differs by {gap.max():.3g}")
             if abs(r[a] - res.rewards[0, i]) > reward_tolerance:
                 return fail("reward", f"{a}: env.py {r[a]:.9f}, engine {res.rewards[0, i]:.9f}")
@@ -1815,14 +1839,18 @@ class EnvPyBatch(_EnvBatch):
     envs one after another in this process: the reference simulator, for checks, for rendering
     and for evaluation on highway-env itself."""
 
-    def __init__(self, scenario: str, n_envs: int, seed: int | None = 0, episode_seed=None, **overrides):
+    def __init__(self, scenario: str, n_envs: int, seed: int | None = 0, episode_seed=None,
+                 observation_variant: str = "paper", **overrides):
+        if observation_variant != "paper":
+            raise ValueError(f"observation_variant {observation_variant!r} exists on the engine only (backend 'engine'); "
+                             f"env.py keeps the paper's observation")
         self._init_batch(n_envs, seed, episode_seed)
         self.envs = [reference.make_env(scenario, **overrides) for _ in range(self.n_envs)]
         self.scenario = scenario
         self.agents = list(self.envs[0].possible_agents)
         self.n_agents = len(self.agents)
+        self.obs_dim = len(reference.observation_layout(scenario))
         self.config = dict(self.envs[0].core.config)
-        self.obs_dim = len(reference.observation_layout(scenario, self.config["observation_variant"]))
         B, N = self.n_envs, self.n_agents
         self.obs = np.zeros((B, N, self.obs_dim), dtype=np.float32)
         self.active = np.zeros((B, N), dtype=np.bool_)
@@ -1900,7 +1928,8 @@ class EngineParallelEnv:
         self.scenario = scenario
         self.possible_agents = [f"cav_{i}" for i in range(self.engine.n_agents)]
         self.agents: list = []
-        self._space = self.engine.template.observation_space(self.possible_agents[0])
+        paper = self.engine.template.observation_space(self.possible_agents[0])  # env.py's Box, sized for this variant
+        self._space = gymnasium.spaces.Box(paper.low.min(), paper.high.max(), shape=(self.engine.obs_dim,), dtype=paper.dtype)
         self._next_seed = seed
         self.comm_mask = np.zeros((self.engine.n_agents,) * 2, dtype=bool)
         self.episode_metrics = None

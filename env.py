@@ -35,13 +35,6 @@ Observation of agent i (float32 vector, layout in `observation_layout(scenario)`
       highway:      [132] lane index / (lanes - 1)
       intersection: [132:135] one-hot of the planned turn (left, straight, right; exit offset 1, 2, 3)
       merge:        [132] 1.0 while on the ramp (lanes j-k, k-b, b-c[2]), else 0.0
-    That is the paper's observation (`observation_variant="paper"`, the default). Two documented deviations
-    (OBSERVATIONS), each measured against it, ask whether the policy can tell when it must brake:
-      "target-speed": one more ego feature after the scenario features, the target speed that
-          FASTER / SLOWER set and IDLE keeps, / max speed (the paper's vector holds only the speed);
-      "speed-scaled": the relative-speed channel divided by the scenario's max speed instead of
-          80 (at the intersection 80 leaves it within about +-0.22), 0 on rays that hit nothing;
-      "target-speed+speed-scaled": both.
     Ray k points at angle heading + k * 2*pi/64 (ray 0 along the agent's heading, counter-
     clockwise) with lidar_frame="ego"; at angle k * 2*pi/64 (ray 0 east) with "world".
 
@@ -160,13 +153,6 @@ MERGE_ARRIVAL_X = 370.0  # [m] past the merge zone (ends at x = 310), highway-en
 INTERSECTION_EXIT_DISTANCE = 25.0  # [m] along the exit lane, as highway-env's has_arrived
 MIN_SPAWN_GAP = 15.0  # [m] minimum centre distance between spawned vehicles in one lane
 
-OBSERVATIONS = {
-    "paper": "the paper's LiDAR + ego vector (default)",
-    "target-speed": "+ the ego target speed / max speed (a deviation: can the policy tell that it must brake?)",
-    "speed-scaled": "LiDAR relative speeds / max speed instead of / 80, 0 where nothing is hit (a deviation)",
-    "target-speed+speed-scaled": "both deviations",
-}
-
 # make_env's override keys, with what each means.
 VERSIONS = {
     "v2": "highway-env's reward per scenario, arrival that pays, a solvable intersection (default)",
@@ -182,7 +168,6 @@ OVERRIDES = {
     "comm_range": "V2V communication range [m]",
     "reward_weights": "[w_speed, w_col, w_arr, w_merge]",
     "lidar_frame": '"ego" (ray 0 along heading) or "world" (highway-env LidarObservation)',
-    "observation_variant": f"observation vector, one of {sorted(OBSERVATIONS)} (OBSERVATIONS)",
     "render_mode": 'None or "rgb_array"',
     "seed": "seed of the first reset() called without a seed",
 }
@@ -195,19 +180,12 @@ SCENARIO_FEATURES = {
 }
 
 
-def observation_layout(scenario: str, observation: str = "paper") -> list[str]:
+def observation_layout(scenario: str) -> list[str]:
     """Names of the observation vector's entries, in order (see the module docstring)."""
     _check_scenario(scenario)
-    _check_observation(observation)
     lidar = [f"lidar_distance_{k}" for k in range(LIDAR_RAYS)]
     lidar += [f"lidar_relative_speed_{k}" for k in range(LIDAR_RAYS)]
-    extra = ["target_speed"] if "target-speed" in observation else []
-    return lidar + EGO_FEATURES + SCENARIO_FEATURES[scenario] + extra
-
-
-def _check_observation(observation: str) -> None:
-    if observation not in OBSERVATIONS:
-        raise ValueError(f"unknown observation {observation!r}; valid: {sorted(OBSERVATIONS)}")
+    return lidar + EGO_FEATURES + SCENARIO_FEATURES[scenario]
 
 
 def _check_scenario(scenario: str) -> None:
@@ -467,11 +445,10 @@ class VectorisedClosestLane:
 class MultiAgentLidarObservation(ObservationType):
     """Observations of all N controlled vehicles as one (N, O) array (inactive rows are 0)."""
 
-    def __init__(self, env: "_MultiAgentDriving", frame: str = "ego", observation: str = "paper") -> None:
+    def __init__(self, env: "_MultiAgentDriving", frame: str = "ego") -> None:
         super().__init__(env)
         self.frame = frame
-        self.observation = observation
-        self.n_features = len(observation_layout(env.scenario, observation))
+        self.n_features = len(observation_layout(env.scenario))
 
     def space(self) -> gymnasium.spaces.Space:
         return gymnasium.spaces.Box(-2.0, 2.0, shape=(self.n_features,), dtype=np.float32)
@@ -482,18 +459,10 @@ class MultiAgentLidarObservation(ObservationType):
         obs = np.zeros((n, self.n_features), dtype=np.float32)
         active = np.flatnonzero(env.active)
         if len(active):
-            raw = self.lidar(active)  # (K,C,2) [m], [m/s]
-            obs[active, :LIDAR_RAYS] = raw[..., 0] / LIDAR_RANGE
-            if "speed-scaled" in self.observation:  # deviation: / max speed, 0 where no ray hits
-                hit = raw[..., 0] < LIDAR_RANGE
-                obs[active, LIDAR_RAYS : 2 * LIDAR_RAYS] = np.where(hit, raw[..., 1] / env.config["speed_range"][1], 0.0)
-            else:
-                obs[active, LIDAR_RAYS : 2 * LIDAR_RAYS] = raw[..., 1] / LIDAR_RANGE
-            ego = env.ego_features(active)
-            if "target-speed" in self.observation:  # deviation: the target speed the meta-actions set
-                target = [env.controlled_vehicles[i].target_speed for i in active]
-                ego = np.concatenate([ego, np.array(target, dtype=np.float32)[:, None] / env.config["speed_range"][1]], axis=1)
-            obs[active, 2 * LIDAR_RAYS :] = ego
+            lidar = self.lidar(active) / LIDAR_RANGE  # (K,C,2)
+            obs[active, :LIDAR_RAYS] = lidar[..., 0]
+            obs[active, LIDAR_RAYS : 2 * LIDAR_RAYS] = lidar[..., 1]
+            obs[active, 2 * LIDAR_RAYS :] = env.ego_features(active)
         return np.clip(obs, -2.0, 2.0)
 
     def lidar(self, observers: np.ndarray) -> np.ndarray:
@@ -560,7 +529,6 @@ class _MultiAgentDriving:
             simulation_frequency=table["simulation_frequency"],
             policy_frequency=1,  # one decision per simulated second
             lidar_frame="ego",
-            observation_variant="paper",  # not highway-env's "observation" (its observation-type dict)
             version="v2",
             spawn_probability=0.0,  # intersection: no HDVs spawned after reset (exact count)
         )
@@ -570,7 +538,7 @@ class _MultiAgentDriving:
     # ---- spaces -------------------------------------------------------------------------
     def define_spaces(self) -> None:
         lo, hi = self.config["speed_range"]
-        self.observation_type = MultiAgentLidarObservation(self, frame=self.config["lidar_frame"], observation=self.config["observation_variant"])
+        self.observation_type = MultiAgentLidarObservation(self, frame=self.config["lidar_frame"])
         self.action_type = MultiAgentAction(
             self,
             action_config={
@@ -1123,7 +1091,6 @@ def make_env(scenario: str, **overrides) -> CAVParallelEnv:
         raise ValueError(f"version must be one of {sorted(VERSIONS)}, got {config['version']!r}")
     if config.get("lidar_frame", "ego") not in ("ego", "world"):
         raise ValueError(f"lidar_frame must be 'ego' or 'world', got {config['lidar_frame']!r}")
-    _check_observation(config.get("observation_variant", "paper"))
     render_mode = overrides.get("render_mode")
     if render_mode not in (None, "rgb_array"):
         raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")

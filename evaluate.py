@@ -108,7 +108,8 @@ class Args:
     only listed in runs.csv"""
     backend: str = "highway-env"
     """simulator of the test episodes: highway-env (env.py, the reference; default) | engine (engine.py,
-    the same episodes compiled, faster; its evaluations are cached apart). Rendering uses env.py"""
+    the same episodes compiled, faster, a run's test episodes played as one batch (run_episodes_batched; one by
+    one under an --eval channel); its evaluations are cached apart). Rendering uses env.py"""
     references: bool = True
     """skip the reference policies (each constant action, uniform random and the privileged rule of rules.py,
     as policies.make_policy builds them): neither evaluate them nor read their caches (by default they are played on the same test seeds
@@ -434,6 +435,11 @@ def run_episode(env, model, env_seed: int, torch_seed: int, greedy: bool = False
             obs_list.append(obs)
             valid_list.append(valid)
             t += 1
+    return finish_episode(record, obs_list, valid_list, draws_list, dict(env.episode_metrics), model)
+
+
+def finish_episode(record: dict, obs_list: list, valid_list: list, draws_list: list, env_metrics: dict, model) -> dict:
+    """run_episode's per-step lists -> its episode dict (arrays, draws, metrics with the link counts)."""
     episode = {k: np.stack(v) for k, v in record.items()}
     episode["obs"], episode["obs_valid"] = np.stack(obs_list), np.stack(valid_list)
     episode["draws"] = {k: np.stack([d[k] for d in draws_list]) for k in draws_list[0]}
@@ -442,13 +448,79 @@ def run_episode(env, model, env_seed: int, torch_seed: int, greedy: bool = False
     layout = model.payload_layout()  # what one agent sends per step, round by round (channel.py)
     import channel
 
-    metrics = dict(env.episode_metrics)
+    metrics = dict(env_metrics)
     metrics.update(links_used=int(used.sum()), links_possible=int(possible.sum() * used.shape[1]),
                    links_outside_range=int(outside.sum()), comm_rounds=int(used.shape[1]),
                    links_delivered=int(delivered.sum()), payload_bytes=channel.bytes_per_agent_step(layout),
                    bytes_sent=float((used * channel.round_bytes(layout, used.shape[1])).sum()))
     episode["metrics"] = metrics
     return episode
+
+
+BATCH_EPISODES = 100  # test episodes per engine batch (evaluate_run with --backend engine)
+EPISODE_FIELDS = ("active", "next_alive", "comm_mask", "actions", "log_prob", "rewards", "team_reward", "cav_rewards",
+                  "tail_steps", "tail_reward", "entropy", "value", "adjacency", "delivered")
+
+
+def run_episodes_batched(batch, model, indices: list, greedy: bool = False) -> list[dict]:
+    """Test episodes `indices` played as one batch on the engine (a BatchedScenario of len(indices) envs):
+    the episodes run_episode plays one by one, bit for bit where the arithmetic is.
+
+    Episode i starts env b from env seed eval_seeds(i)[0], and every random draw of row b comes from a
+    torch.Generator seeded with eval_seeds(i)[1] (intnet.row_generators), the seed run_episode gives torch's
+    global RNG: row b draws the same numbers in the same order. The forward runs all B rows at once, so a
+    matrix product may round differently in the last bit than at B = 1; a sampled action flips only where
+    that moves a probability across its uniform draw (tests/test_evaluate.py checks each method's episodes
+    equal). Finished envs stop stepping (running mask) until the longest episode ends. Without a V2V
+    channel only (the channel draws from one generator per model): evaluate_run plays channels one by one.
+    Returns run_episode's dicts, in the order of `indices`."""
+    import intnet
+
+    B, agents = len(indices), [f"cav_{k}" for k in range(batch.n_agents)]
+    if batch.n_envs != B:
+        raise ValueError(f"the batch has {batch.n_envs} envs for {B} episodes")
+    seeds = [train.eval_seeds(i) for i in indices]
+    generators = [torch.Generator().manual_seed(torch_seed) for _, torch_seed in seeds]
+    obs = batch.reset(seeds=[env_seed for env_seed, _ in seeds])
+    active, comm = batch.active.copy(), batch.comm.copy()
+    records = [{k: [] for k in EPISODE_FIELDS} for _ in range(B)]
+    obs_lists = [[obs[b].copy()] for b in range(B)]
+    valid_lists = [[np.ones(len(agents), dtype=bool)] for _ in range(B)]
+    draws_lists, metrics = [[] for _ in range(B)], [None] * B
+    running = np.ones(B, dtype=bool)
+    state = model.initial_state(B, len(agents))
+    with torch.inference_mode(), intnet.row_generators(generators):
+        while running.any():
+            out, state = model(torch.from_numpy(obs), state, torch.from_numpy(comm), torch.from_numpy(active), greedy=greedy)
+            action = out.action.numpy().astype(np.int64)
+            res = batch.step(np.where(active, action, 1), running)
+            adjacency = [a.numpy() > 0.5 for a in out.adjacency]
+            delivered = adjacency if out.delivered is None else [a.numpy() > 0.5 for a in out.delivered]
+            next_obs = np.where(res.acting[..., None], res.final_obs, 0.0).astype(np.float32)
+            for b in np.flatnonzero(running):
+                r = records[b]
+                r["active"].append(active[b].copy())
+                r["next_alive"].append(res.acting[b] & ~(res.terminated[b] | res.arrived[b]))
+                r["comm_mask"].append(comm[b].copy())
+                r["actions"].append(action[b])
+                r["log_prob"].append(out.log_prob[b].numpy().astype(np.float32))
+                r["entropy"].append(out.entropy[b].numpy().astype(np.float32))
+                r["value"].append(out.value[b].numpy().astype(np.float32))
+                r["rewards"].append(np.where(res.acting[b], res.rewards[b], 0.0).astype(np.float32))
+                r["team_reward"].append(np.float32(res.team_reward[b]))
+                r["cav_rewards"].append(res.rewards[b].astype(np.float32))
+                r["tail_steps"].append(np.int64(res.tail_steps[b]))
+                r["tail_reward"].append(np.float32(res.tail_reward if res.tail_steps[b] else 0.0))
+                empty = np.zeros((0, len(agents), len(agents)), dtype=bool)
+                r["adjacency"].append(np.stack([a[b] for a in adjacency]) if adjacency else empty)
+                r["delivered"].append(np.stack([a[b] for a in delivered]) if delivered else empty)
+                draws_lists[b].append({k: v[b].numpy() for k, v in out.draws.items()})
+                obs_lists[b].append(next_obs[b])
+                valid_lists[b].append(res.acting[b].copy())
+            for b, episode_metrics in res.episodes:
+                metrics[b], running[b] = dict(episode_metrics), False
+            obs, active, comm = next_obs, res.active, res.comm_mask  # (a finished env's rows: its next episode, unused)
+    return [finish_episode(records[b], obs_lists[b], valid_lists[b], draws_lists[b], metrics[b], model) for b in range(B)]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -540,11 +612,26 @@ def evaluate_run(run: dict, args: Args, channel: Optional[dict] = None) -> dict:
         if cache_matches(cached, digest):
             return {**cached, **run_key(run)}  # the settings as run_key reads them today (a cache may predate a field)
     method, spec, cfg, state, trained = load_run(run)
+    if spec.get("observation_variant", "paper") != "paper" and args.backend != "engine":
+        raise SystemExit(f"evaluate.py: {run['name']} was trained with --observation {spec['observation_variant']}, "
+                         f"which exists on the engine only: evaluate it with --backend engine")
     spec = {**spec, "backend": args.backend}
     cfg = {**cfg, **channel}  # older checkpoints have no channel fields: IntNetConfig's defaults are "no channel"
     tasks = [(i, args.greedy) for i in range(args.episodes)]
     bar = dict(total=len(tasks), unit="ep", desc=run["name"], dynamic_ncols=True, leave=False)
-    if args.workers == 1:
+    if args.backend == "engine" and label == "none":  # one batch of all the test episodes (run_episodes_batched)
+        import engine
+
+        _, model = build_env_and_model(method, spec, cfg, state)
+        overrides = {k: v for k, v in spec.items() if k not in ("scenario", "backend")}
+        with tqdm(total=len(tasks), **{k: v for k, v in bar.items() if k != "total"}) as progress:
+            episodes = []
+            for start in range(0, len(tasks), BATCH_EPISODES):
+                indices = [i for i, _ in tasks[start:start + BATCH_EPISODES]]
+                batch = engine.BatchedScenario(spec["scenario"], len(indices), **overrides)
+                episodes += run_episodes_batched(batch, model, indices, greedy=args.greedy)
+                progress.update(len(indices))
+    elif args.workers == 1:
         env, model = build_env_and_model(method, spec, cfg, state)
         episodes = [run_episode(env, model, *train.eval_seeds(i), greedy=args.greedy) for i, _ in tqdm(tasks, **bar)]
         env.close()

@@ -73,6 +73,7 @@ Choices where the paper is ambiguous (each is also commented at the line that im
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 from typing import Optional
@@ -86,7 +87,7 @@ import channel
 __all__ = [
     "IntNetConfig", "StepOutput", "ObservationEncoder", "gat_attention", "GATLayer", "CommScheduler",
     "ObservationPredictor", "PolicyValueHeads", "IntNet", "comm_range_graph", "masked_mean_messages",
-    "replayed", "sample_categorical", "straight_through_link", "link_usage", "discounted_returns", "standardized_advantage",
+    "replayed", "row_generators", "sample_categorical", "straight_through_link", "link_usage", "discounted_returns", "standardized_advantage",
     "actor_critic_loss", "communication_price", "obs_prediction_loss",
 ]
 
@@ -212,11 +213,49 @@ def replayed(draws: Optional[dict], key: str):
     return None if draws is None else draws[key]
 
 
+_ROW_GENERATORS: Optional[list] = None  # set by row_generators(): one torch.Generator per batch row
+
+
+@contextlib.contextmanager
+def row_generators(generators: list):
+    """Inside this block every random draw of the models (actions, IC3Net's gate, the schedulers'
+    Gumbel noise) takes batch row b's numbers from generators[b] instead of torch's global RNG.
+
+    Row b then draws exactly what a B = 1 rollout seeded like generators[b] draws (the same calls
+    on the same shapes, in the same order), so B episodes played as one batch are the B episodes
+    played one by one (evaluate.py's batched evaluation). Not for training: the trainer's
+    streams share the global RNG."""
+    global _ROW_GENERATORS
+    previous, _ROW_GENERATORS = _ROW_GENERATORS, list(generators)
+    try:
+        yield
+    finally:
+        _ROW_GENERATORS = previous
+
+
+def _per_row(shape_rows: int) -> Optional[list]:
+    """The active row generators (checked against the batch size), or None for the global RNG."""
+    if _ROW_GENERATORS is None:
+        return None
+    if len(_ROW_GENERATORS) != shape_rows:
+        raise ValueError(f"row_generators holds {len(_ROW_GENERATORS)} generators for a batch of {shape_rows} rows")
+    return _ROW_GENERATORS
+
+
+def exponential_noise(like: Tensor) -> Tensor:
+    """Exp(1) noise shaped like `like` (B, ...), from torch's global RNG or row_generators()."""
+    rows = _per_row(like.shape[0])
+    if rows is None:
+        return torch.empty_like(like).exponential_()
+    return torch.stack([torch.empty_like(like[b]).exponential_(generator=g) for b, g in enumerate(rows)])
+
+
 def sample_categorical(logits: Tensor, drawn: Optional[Tensor] = None, greedy: bool = False):
     """Pick one of K options per row of `logits` (..., K): replayed (`drawn`), argmax, or sampled.
 
     Returns (choice (...) long, log_prob (...), entropy (...), probs (..., K)).
-    Sampling uses torch's global RNG (torch.multinomial), so seeding torch makes a rollout repeatable.
+    Sampling uses torch's global RNG (torch.multinomial), so seeding torch makes a rollout repeatable
+    (or one generator per batch row, see row_generators).
     """
     log_probs = torch.log_softmax(logits, dim=-1)
     probs = log_probs.exp()
@@ -225,8 +264,13 @@ def sample_categorical(logits: Tensor, drawn: Optional[Tensor] = None, greedy: b
     elif greedy:
         choice = probs.argmax(dim=-1)
     else:
-        flat = probs.detach().reshape(-1, probs.shape[-1])
-        choice = torch.multinomial(flat, 1).view(probs.shape[:-1])
+        rows = _per_row(probs.shape[0])
+        if rows is None:
+            flat = probs.detach().reshape(-1, probs.shape[-1])
+            choice = torch.multinomial(flat, 1).view(probs.shape[:-1])
+        else:  # row b's draws from its own generator, on the shape a B = 1 call would have
+            choice = torch.stack([torch.multinomial(probs[b].detach().reshape(-1, probs.shape[-1]), 1, generator=g)
+                                  .view(probs.shape[1:-1]) for b, g in enumerate(rows)])
     log_prob = log_probs.gather(-1, choice.unsqueeze(-1)).squeeze(-1)
     entropy = -(probs * log_probs).sum(-1)
     return choice, log_prob, entropy, probs
@@ -410,7 +454,7 @@ class CommScheduler(nn.Module):
                 noise = torch.zeros_like(logits)
             else:  # Gumbel(0, 1) = -log(Exp(1)), from torch's global RNG like F.gumbel_softmax;
                 # the clamp turns a (rare) exact 0 of the exponential into a finite, huge noise instead of inf
-                noise = -torch.empty_like(logits).exponential_().clamp_(min=torch.finfo(logits.dtype).tiny).log()
+                noise = -exponential_noise(logits).clamp_(min=torch.finfo(logits.dtype).tiny).log()
             new_draws[key] = noise
             # never a link outside range or to/from an inactive agent; the diagonal is 0 here (choice 12)
             graphs.append(straight_through_link(logits, noise, self.temperature) * allowed)

@@ -80,7 +80,7 @@ CRITICS = ("shared", "central")  # learner.CRITICS
 LR_SCHEDULES = ("constant", "linear")
 CHANNEL_MODELS = ("independent", "gilbert")  # channel.CHANNEL_MODELS (not imported here: keeps --help light)
 ENV_VERSIONS = ("v2", "v1")  # env.VERSIONS (not imported here: env.py pulls in highway-env)
-OBSERVATIONS = ("paper", "target-speed", "speed-scaled", "target-speed+speed-scaled")  # env.OBSERVATIONS
+OBSERVATIONS = ("paper", "target-speed", "speed-scaled", "target-speed+speed-scaled")  # engine.OBSERVATIONS
 EVAL_SEED_OFFSET = 10**9
 """Evaluation episode i uses env seed EVAL_SEED_OFFSET + i; training env seeds are < 10**9."""
 ACTION_NAMES = tuple(ACTIONS)  # env.py's meta-actions 0..4, in index order (actions.ACTIONS)
@@ -117,7 +117,7 @@ class Args:
     """scenario definition of env.py: v2 (highway-env's rewards, arrival that pays, a solvable
     intersection) | v1 (the first definition: the raw reward, kept so that runs trained with it can be re-evaluated)"""
     observation: str = "paper"
-    """observation vector (env.OBSERVATIONS): paper (the paper's LiDAR + ego features) | target-speed (+ the
+    """observation vector (engine.OBSERVATIONS; the deviations need --backend engine): paper (the paper's LiDAR + ego features) | target-speed (+ the
     target speed that FASTER/SLOWER set) | speed-scaled (LiDAR relative speeds / max speed instead of / 80) |
     target-speed+speed-scaled. Not paper: documented deviations that ask whether the policy can tell when it
     must brake (docs/coordination.md); run name suffix -o<observation>"""
@@ -302,6 +302,8 @@ def parse_args(argv=None) -> tuple[Args, set]:
         problems.append(f"--n-agents must be a positive integer, got {args.n_agents}")
     if not args.lr > 0:
         problems.append(f"--lr must be positive, got {args.lr}")
+    if args.observation != "paper" and args.backend != "engine":
+        problems.append(f"--observation {args.observation} exists on the engine only: use --backend engine")
     if not 0.0 <= args.gamma <= 1.0:
         problems.append(f"--gamma must be in [0, 1], got {args.gamma}")
     if not 0.0 <= args.gae_lambda <= 1.0:
@@ -386,10 +388,12 @@ def make_env(scenario: str, n_cavs=None, render_mode=None, version="v2", backend
         return engine.EngineParallelEnv(scenario, n_cavs=n_cavs, version=version, observation_variant=observation_variant)
     if backend != "highway-env":
         raise ValueError(f"unknown backend {backend!r}; valid: {list(BACKENDS)}")
+    if observation_variant != "paper":
+        raise ValueError(f"observation {observation_variant!r} exists on the engine only: use backend 'engine' "
+                         f"(env.py keeps the paper's observation)")
     import env as env_module
 
-    return env_module.make_env(scenario, n_cavs=n_cavs, render_mode=render_mode, version=version,
-                               observation_variant=observation_variant)
+    return env_module.make_env(scenario, n_cavs=n_cavs, render_mode=render_mode, version=version)
 
 
 TABLE_V_SETTINGS = dict(lr=1e-4, batch_size=200, advantage_norm=False, entropy_coeff=0.0)
@@ -999,7 +1003,8 @@ def open_run(args: Args, explicit: frozenset) -> tuple[Args, Optional[dict], Opt
     if args.init_from is not None and not os.path.isfile(checkpoint_file(args.init_from)):
         raise RunError(f"--init-from {args.init_from}: no checkpoint.pt there (give a run folder or its checkpoint)")
     # Build one env first: a CAV count the scenario does not support fails here, before any work.
-    probe = make_env(args.scenario, n_cavs=args.n_agents, version=args.env_version, observation_variant=args.observation)
+    probe = make_env(args.scenario, n_cavs=args.n_agents, version=args.env_version, observation_variant=args.observation,
+                     backend="highway-env" if args.observation == "paper" else "engine")  # deviations: engine only
     agent0 = probe.possible_agents[0]
     dims = dict(obs_dim=int(probe.observation_space(agent0).shape[0]), n_actions=int(probe.action_space(agent0).n),
                 n_agents=len(probe.possible_agents))

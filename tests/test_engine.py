@@ -86,11 +86,10 @@ def test_long_episodes_match_env(scenario):
 @pytest.mark.parametrize("scenario, overrides", [
     ("intersection", dict(version="v1")), ("merge", dict(version="v1")),
     ("highway", dict(lidar_frame="world")), ("intersection", dict(n_cavs=8)),
-    ("intersection", dict(observation_variant="target-speed+speed-scaled")),
 ])
 def test_variants_match_env(scenario, overrides):
     """make_env's overrides mean the same in the engine: v1 rewards and geometry, the world-frame
-    LiDAR, more CAVs, the observation deviations."""
+    LiDAR, more CAVs."""
     _, divergences, _ = play(scenario, range(3), "random", **overrides)
     assert divergences == [], divergences
 
@@ -162,3 +161,32 @@ def test_rule_policies_run_on_the_engine(scenario):
                 env.step(chosen)
             played.append((actions, env.episode_metrics))
         assert played[0] == played[1]
+
+
+@pytest.mark.parametrize("scenario", ["intersection", "highway"])
+def test_observation_deviations_are_the_paper_observation_rescaled_plus_the_target_speed(scenario):
+    """OBSERVATIONS (engine only): with the same seeds and actions, "target-speed+speed-scaled" is the paper's
+    vector with the relative-speed channel x 80 / max speed where a ray hits (0 where none does) and one more
+    entry, the CAV's target speed / max speed, which SLOWER lowers before the speed follows."""
+    hi = reference.SCENARIOS[scenario]["speed_range"][1]
+    paper, variant = E.BatchedScenario(scenario, 4), E.BatchedScenario(scenario, 4, observation_variant="target-speed+speed-scaled")
+    assert variant.obs_dim == paper.obs_dim + 1 and E.observation_layout(scenario, "target-speed")[-1] == "target_speed"
+    a, b = paper.reset(seeds=range(4)), variant.reset(seeds=range(4))
+    rng, rays, braking = np.random.default_rng(0), reference.LIDAR_RAYS, False
+    for _ in range(6):
+        active = paper.active
+        distance, speed = a[..., :rays], a[..., rays:2 * rays]
+        np.testing.assert_array_equal(b[..., :rays], distance)
+        np.testing.assert_array_equal(b[..., 2 * rays:-1], a[..., 2 * rays:])
+        hit = (distance < 1.0) & active[..., None]
+        assert hit.any() and (~hit & active[..., None]).any()
+        np.testing.assert_allclose(b[..., rays:2 * rays][hit], np.clip(speed[hit] * reference.LIDAR_RANGE / hi, -2, 2), atol=1e-5)
+        assert (b[..., rays:2 * rays][~hit & active[..., None]] == 0).all()
+        slots = np.take_along_axis(variant.S[:, :, E.TARGET_SPEED], variant.cav_slot, axis=1)
+        np.testing.assert_allclose(b[..., -1][active], slots[active] / hi, atol=1e-6)
+        braking |= bool((b[..., -1][active] < a[..., 2 * rays][active] - 0.05).any())
+        actions = np.where(rng.random((4, paper.n_agents)) < 0.5, E.SLOWER, E.IDLE)
+        a, b = paper.step(actions).obs, variant.step(actions).obs
+    assert braking, "no CAV's target speed fell below its speed: the new entry was never tested where it matters"
+    with pytest.raises(ValueError, match="engine only"):
+        E.make_batch("highway-env", scenario, 1, observation_variant="speed-scaled")

@@ -335,7 +335,6 @@ def test_render_rgb_array_without_display():
         (dict(scenario="merge", n_cavs=9), "supports n_cavs"),
         (dict(scenario="intersection", n_cavs=2.5), "supports n_cavs"),
         (dict(scenario="highway", lidar_frame="polar"), "lidar_frame"),
-        (dict(scenario="highway", observation_variant="target_speed"), "unknown observation"),
         (dict(scenario="highway", render_mode="human"), "render_mode"),
         (dict(scenario="highway", max_steps=0), "max_steps"),
     ],
@@ -360,29 +359,3 @@ def test_step_with_missing_or_unknown_agent_raises():
         env.step({"cav_0": 1})
     with pytest.raises(ValueError, match="not active"):
         env.step({"cav_0": 1, "cav_1": 1, "cav_2": 1, "cav_7": 1})
-
-
-def test_observation_deviations_add_the_target_speed_and_rescale_relative_speeds():
-    """observation_variant: "target-speed" appends target speed / max speed, which SLOWER lowers at
-    once while the speed lags behind; "speed-scaled" divides the relative-speed channel by the max
-    speed instead of 80 where a ray hits, 0 where none does; the paper's vector is left as it was."""
-    hi = SCENARIOS["intersection"]["speed_range"][1]
-    envs = {v: make_env("intersection", observation_variant=v) for v in ("paper", "target-speed", "speed-scaled")}
-    obs = {v: e.reset(seed=3)[0] for v, e in envs.items()}
-    layout = observation_layout("intersection", "target-speed")
-    assert layout[-1] == "target_speed" and len(layout) == len(observation_layout("intersection")) + 1
-    assert obs["target-speed"]["cav_0"].shape == (len(layout),)
-    for _ in range(2):  # SLOWER twice: the target drops a step each time, the speed follows later
-        obs = {v: e.step({a: 4 for a in e.agents})[0] for v, e in envs.items()}
-    agent = next(a for a in obs["paper"] if a in obs["target-speed"])
-    target = envs["target-speed"].core.controlled_vehicles[int(agent.split("_")[1])].target_speed
-    assert obs["target-speed"][agent][-1] == pytest.approx(target / hi)
-    assert target < obs["target-speed"][agent][2 * LIDAR_RAYS] * hi  # below the current speed: it says "braking"
-    np.testing.assert_array_equal(obs["target-speed"][agent][:-1], obs["paper"][agent])
-    distance, speed = obs["paper"][agent][:LIDAR_RAYS], obs["paper"][agent][LIDAR_RAYS:2 * LIDAR_RAYS]
-    scaled = obs["speed-scaled"][agent][LIDAR_RAYS:2 * LIDAR_RAYS]
-    hit = distance < 1.0
-    assert hit.any() and (~hit).any()
-    np.testing.assert_allclose(scaled[hit], np.clip(speed[hit] * LIDAR_RANGE / hi, -2, 2), atol=1e-5)
-    assert (scaled[~hit] == 0).all()
-    np.testing.assert_array_equal(obs["speed-scaled"][agent][:LIDAR_RAYS], distance)

@@ -658,3 +658,28 @@ def test_a_slimmed_run_evaluates_as_before_from_its_re_keyed_cache_and_refuses_t
     assert fresh["per_episode"] == before["per_episode"] and fresh["arrival_rate"] == before["arrival_rate"]
     result = run_script("train.py", "--resume", str(run_dir), "--episodes", "6")
     assert result.returncode == 2 and "holds the policy only" in result.stderr and "Traceback" not in result.stderr
+
+
+@pytest.mark.parametrize("method", list(train.METHODS))
+def test_batched_test_episodes_are_the_episodes_played_one_by_one(method):
+    """run_episodes_batched (evaluate.py --backend engine): 8 test episodes as one engine batch, each row
+    drawing from its own generator seeded as run_episode seeds torch, give run_episode's episodes: the
+    same actions, observations, rewards, links, draws and metrics; log-probabilities, entropies and values
+    to float rounding (a B = 8 matrix product may round differently from B = 1)."""
+    import engine
+    import intnet
+
+    torch.manual_seed(0)
+    spec = {"scenario": "intersection", "backend": "engine"}
+    env, model = evaluate.build_env_and_model(method, spec, dataclasses.asdict(intnet.IntNetConfig()))
+    one = [evaluate.run_episode(env, model, *train.eval_seeds(i)) for i in range(8)]
+    many = evaluate.run_episodes_batched(engine.BatchedScenario("intersection", 8), model, list(range(8)))
+    assert len({len(e["actions"]) for e in one}) > 1, "episodes of one length would not test the running mask"
+    for a, b in zip(one, many):
+        assert a["metrics"] == b["metrics"]
+        for key in a["draws"]:
+            np.testing.assert_array_equal(a["draws"][key], b["draws"][key])
+        for key in ("log_prob", "entropy", "value"):
+            np.testing.assert_allclose(a[key], b[key], atol=1e-5)
+        for key in set(a) - {"draws", "metrics", "log_prob", "entropy", "value"}:
+            np.testing.assert_array_equal(a[key], b[key], err_msg=key)
