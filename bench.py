@@ -8,6 +8,7 @@
     python bench.py profile # where a training update's time goes (cProfile: collect, forward's parts, backward)
     python bench.py engine  # engine.py vs env.py env steps/s per core, random actions, B = 256
     python bench.py parity  # engine.py vs env.py step by step: 200 episodes per scenario and policy
+    python bench.py evaluate  # test episodes/s of committed runs: env.py one by one vs one engine batch
 
 Machines are shared and noisy: each figure is the median of several repeats, and only ratios
 measured in one run should be compared. These are benchmarks, not tests.
@@ -320,6 +321,55 @@ def bench_engine(n_steps: int, repeats: int, n_envs: int = 256) -> None:
         print(f"{scenario:<14}{rate_ref:>10.1f}{rate_engine:>12.1f}{rate_engine / rate_ref:>8.1f}x")
 
 
+def bench_evaluate(episodes: int, repeats: int, scenarios=None, methods=None) -> None:
+    """Test episodes/s of evaluate.py's two ways to play a run's test episodes, side by side in this run, one
+    core: env.py one episode at a time (evaluate.run_episode, what --workers 1 does on the default backend) and
+    the engine, all of them as one batch (evaluate.run_episodes_batched, --backend engine). Each committed
+    Table I run of seed 0 (results/runs/<scenario>__<method>__0), the same test seeds; it also checks that both
+    ways end every episode alike (length, outcome and team return)."""
+    import torch
+
+    import engine
+    import evaluate
+    import train
+
+    torch.set_num_threads(1)
+    scenarios = scenarios or ["intersection", "highway", "merge", "highway-far"]
+    methods = methods or list(train.METHODS)
+    print(f"test episodes/s, {episodes} episodes (seeds 10**9 + i) per run and repeat, sampled actions, one core; "
+          f"median of {repeats}")
+    print(f"{'run':<28}{'env.py':>9}{'engine':>10}{'ratio':>9}  same episodes")
+    ratios = []
+    for scenario in scenarios:
+        for method in methods:
+            run = {"checkpoint": train.checkpoint_file(f"results/runs/{scenario}__{method}__0")}
+            method_name, spec, cfg, state, _ = evaluate.load_run(run)
+            env, model = evaluate.build_env_and_model(method_name, {**spec, "backend": "highway-env"}, cfg, state)
+            overrides = {k: v for k, v in spec.items() if k != "scenario"}
+            played = {}
+
+            def one_by_one():
+                start = time.perf_counter()
+                played["env.py"] = [evaluate.run_episode(env, model, *train.eval_seeds(i)) for i in range(episodes)]
+                return episodes, time.perf_counter() - start
+
+            def batched():
+                start = time.perf_counter()
+                batch = engine.BatchedScenario(scenario, episodes, **overrides)
+                played["engine"] = evaluate.run_episodes_batched(batch, model, list(range(episodes)))
+                return episodes, time.perf_counter() - start
+
+            batched()  # numba's compile, outside the timing
+            rate_ref, rate_engine = _median_rate(one_by_one, repeats), _median_rate(batched, repeats)
+            ref, eng = (evaluate.summarise(played[k], evaluate.Args())["per_episode"] for k in ("env.py", "engine"))
+            same = sum(evaluate.same_outcome(a, b) for a, b in zip(ref, eng))
+            ratios.append(rate_engine / rate_ref)
+            print(f"{scenario + '/' + method:<28}{rate_ref:>9.2f}{rate_engine:>10.1f}{rate_engine / rate_ref:>8.1f}x  "
+                  f"{same}/{episodes}")
+            env.close()
+    print(f"median ratio {statistics.median(ratios):.1f}x")
+
+
 def bench_parity(episodes: int, scenarios=None, policy_names=None) -> None:
     """engine.compare_episode over `episodes` seeds per scenario and policy: env.py and the engine
     stepped side by side with the same actions; every divergent episode is listed with its cause."""
@@ -424,7 +474,7 @@ def bench_profile(episodes: int, scenario: str, method: str, warm: int = 200, co
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=["env", "lidar", "model", "train", "compile", "profile", "engine", "parity"], help="what to benchmark")
+    parser.add_argument("what", choices=["env", "lidar", "model", "train", "compile", "profile", "engine", "parity", "evaluate"], help="what to benchmark")
     parser.add_argument("--repeats", type=int, default=5, help="repeats; the median is printed")
     parser.add_argument("--steps", type=int, default=300, help="env steps (env) or states (lidar) per repeat")
     parser.add_argument("--episodes", type=int, default=1200, help="training episodes per repeat (train), "
@@ -451,6 +501,10 @@ def main() -> None:
         bench_engine(args.steps, args.repeats)
     elif args.what == "parity":
         bench_parity(args.episodes if "--episodes" in sys.argv else 200)
+    elif args.what == "evaluate":
+        bench_evaluate(args.episodes if "--episodes" in sys.argv else 20, args.repeats,
+                       [args.scenario] if "--scenario" in sys.argv else None,
+                       [args.method] if "--method" in sys.argv else None)
 
 
 if __name__ == "__main__":
