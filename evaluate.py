@@ -766,11 +766,13 @@ def reference_episode(task: tuple) -> dict:
     return play_reference_episode(_reference_envs[key], policies.make_policy(name, scenario), i)
 
 
-def source_fingerprint() -> str:
-    """Hash of the files that define the scenarios and the reference policies (cache key)."""
-    here = os.path.dirname(os.path.abspath(__file__))
+def source_fingerprint(backend: str = "highway-env", folder: Optional[str] = None) -> str:
+    """Hash of the files that define the scenarios and the reference policies (cache key): env.py,
+    policies.py and rules.py, and engine.py too for the engine's evaluations (an edit of the engine
+    makes them stale; env.py's stay valid). `folder`: where the files are (default: this file's)."""
+    here = folder or os.path.dirname(os.path.abspath(__file__))
     digest = hashlib.sha256()
-    for name in ("env.py", "policies.py", "rules.py"):
+    for name in ("env.py", "policies.py", "rules.py") + (("engine.py",) if backend == "engine" else ()):
         with open(os.path.join(here, name), "rb") as fh:
             digest.update(fh.read())
     return digest.hexdigest()[:16]
@@ -806,10 +808,10 @@ def evaluate_references(wanted: list[tuple[str, int, str]], args: Args) -> dict:
     """Reference policies on the args.episodes test episodes of each (scenario, CAV count, policy)
     in `wanted`, in one worker pool with a progress bar; each is cached under <results>/reference/ as
     soon as its episodes are played (a Ctrl-C keeps those), keyed by the sources of env.py, policies.py
-    and rules.py. -> {(scenario, n): {policy: result}}"""
+    and rules.py (and engine.py on the engine). -> {(scenario, n): {policy: result}}"""
     from tqdm import tqdm
 
-    fingerprint = source_fingerprint()
+    fingerprint = source_fingerprint(args.backend)
     out, todo = {}, []
     for scenario, n, name in wanted:
         cached = cached_reference(scenario, n, name, args, fingerprint)

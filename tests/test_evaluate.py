@@ -683,3 +683,27 @@ def test_batched_test_episodes_are_the_episodes_played_one_by_one(method):
             np.testing.assert_allclose(a[key], b[key], atol=1e-5)
         for key in set(a) - {"draws", "metrics", "log_prob", "entropy", "value"}:
             np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+
+
+def test_reference_caches_are_keyed_by_the_simulator_that_played_them(tmp_path):
+    """A cached reference evaluation is reused only while the sources that played it are unchanged: env.py,
+    policies.py and rules.py for both backends, and engine.py for the engine's. The committed env.py caches
+    (results/reference) carry today's key, so a fresh clone reuses them."""
+    import glob
+    import shutil
+
+    committed = [json.loads(open(p).read())["source"] for p in glob.glob(os.path.join(evaluate.COMMITTED_RESULTS, "reference", "*.json"))]
+    assert committed and set(committed) == {evaluate.source_fingerprint("highway-env")}
+    here = os.path.dirname(os.path.abspath(evaluate.__file__))
+    for name in ("env.py", "policies.py", "rules.py", "engine.py"):
+        shutil.copy(os.path.join(here, name), tmp_path / name)
+    keys = {}
+    for edited in (None, "engine.py", "rules.py"):
+        if edited is not None:
+            with open(tmp_path / edited, "a") as fh:
+                fh.write("\n# an edit\n")
+        keys[edited] = tuple(evaluate.source_fingerprint(backend, str(tmp_path)) for backend in ("highway-env", "engine"))
+    assert keys[None] == (evaluate.source_fingerprint("highway-env"), evaluate.source_fingerprint("engine"))
+    assert keys[None][0] != keys[None][1]
+    assert keys["engine.py"][0] == keys[None][0] and keys["engine.py"][1] != keys[None][1]
+    assert keys["rules.py"][0] != keys["engine.py"][0] and keys["rules.py"][1] != keys["engine.py"][1]
