@@ -4,7 +4,8 @@
     python bench.py lidar   # one LiDAR pass: vectorised vs highway-env's LidarObservation, same state
     python bench.py model   # IntNet forward+backward agent-steps/s on a 200-step rollout batch
     python bench.py train   # training env steps/s (learning included), engine vs highway-env backend
-    python bench.py compile # train.py --compile vs eager, IntNet, continued from one checkpoint
+    python bench.py compile # train.py --compile vs eager (--variants: inductor's options), IntNet, from one checkpoint
+    python bench.py split   # ms per lockstep step: forward, engine, update; --variants as compile (REV:NAME too)
     python bench.py profile # where a training update's time goes (cProfile: collect, forward's parts, backward)
     python bench.py engine  # engine.py vs env.py env steps/s per core, random actions, B = 256
     python bench.py parity  # engine.py vs env.py step by step: 200 episodes per scenario and policy
@@ -234,7 +235,8 @@ def bench_train(episodes: int, repeats: int, scenario: str = "highway") -> None:
                     name = f"{method}_{backend}_r{r}"
                     subprocess.run(
                         [sys.executable, "train.py", "--scenario", scenario, "--method", method, "--episodes",
-                         str(episodes), "--backend", backend, "--out", tmp, "--run-name", name, "--no-tensorboard"],
+                         str(episodes), "--backend", backend, "--out", tmp, "--run-name", name, "--no-tensorboard",
+                         "--eager"],
                         check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                     )
                     stats = train.throughput(f"{tmp}/{name}/progress.csv")
@@ -247,48 +249,102 @@ def bench_train(episodes: int, repeats: int, scenario: str = "highway") -> None:
 
 
 # --------------------------------------------------------------------------------- compile
-def bench_compile(episodes: int, scenario: str = "merge", method: str = "intnet", warm: int = 500) -> None:
-    """train.py with and without --compile, from the same checkpoint, on the same episodes.
+COMPILE_VARIANTS = {
+    # name -> (train.py flags, environment variables); every compiled variant is PyTorch's inductor
+    "eager": (["--eager"], {}),  # (a revision older than --eager runs eagerly without it)
+    "compile": (["--compile"], {}),
+    # inductor's C++ wrapper: the compiled graph's kernels are called from C++, not from generated Python
+    "compile+cpp-wrapper": (["--compile"], {"TORCHINDUCTOR_CPP_WRAPPER": "1"}),
+    # inductor times its own C++ GEMM templates against ATen's (MKL / oneDNN) for every matrix product shape
+    "compile+autotune": (["--compile"], {"TORCHINDUCTOR_MAX_AUTOTUNE": "1",
+                                         "TORCHINDUCTOR_MAX_AUTOTUNE_GEMM_BACKENDS": "CPP,ATEN"}),
+}
+"""variants of `bench.py compile --variants`: how train.py runs, not what it computes (same equations)"""
 
-    Trains `warm` episodes eagerly, copies the run folder, and continues the two copies for
-    `episodes` more: one eager, one with --compile (its first update after the resume, which
-    holds the compilation, is left out, and timed apart). Both continue from one policy on the
-    same episode seeds, so they play nearly the same steps; each prints the median over its
-    updates of the env steps/s (learning included) and its overall rate. One torch thread
-    (--learner-threads 1, as the sweep's runs).
+
+def bench_compile(episodes: int, scenario: str = "merge", method: str = "intnet", warm: int = 500,
+                  variants=("eager", "compile")) -> None:
+    """train.py eager and compiled (COMPILE_VARIANTS), from the same checkpoint, on the same episodes;
+    ratios against the first variant.
+
+    Trains `warm` episodes eagerly, copies the run folder once per variant, and continues each copy
+    for `episodes` more (the first update after the resume, which holds any compilation, is left
+    out, and timed apart). All continue from one policy on the same episode seeds, so they play
+    nearly the same steps; each prints the median over its updates of the env steps/s (learning
+    included), the median collect and learn seconds of an update, and its overall rate. One torch
+    thread (--learner-threads 1, as the sweep's runs); PyTorch's compile cache is whatever this
+    machine holds (the first update says how long the compile took).
+
+    A variant written REV:NAME runs NAME with the train.py of git revision REV (`git archive REV`,
+    unpacked in a temporary folder): the trainer of another version on the same checkpoint, e.g.
+    `--variants f21e363:compile,compile` for an earlier main against this checkout. The start is
+    trained by the first variant's train.py (an older train.py may not read a newer config): put
+    the oldest revision first.
     """
     import csv
+    import os
     import shutil
     import subprocess
     import tempfile
 
     import train
 
+    unknown = [v for v in variants if v.rpartition(":")[2] not in COMPILE_VARIANTS]
+    if unknown:
+        raise SystemExit(f"bench.py compile: unknown variant(s) {', '.join(unknown)}; valid: {', '.join(COMPILE_VARIANTS)}, "
+                         f"each optionally as REV:NAME (a git revision's train.py)")
+    here = os.path.dirname(os.path.abspath(__file__))
     base = [sys.executable, "train.py", "--learner-threads", "1", "--no-tensorboard"]
-    print(f"train.py --scenario {scenario} --method {method}: eager vs --compile, {episodes} episodes each, "
+    print(f"train.py --scenario {scenario} --method {method}: {', '.join(variants)}; {episodes} episodes each, "
           f"continued from one {warm}-episode checkpoint; env steps/s, learning included")
     with tempfile.TemporaryDirectory() as tmp:
+        code = {"": here}
+        for rev in dict.fromkeys(v.rpartition(":")[0] for v in variants):
+            if rev not in code:  # that revision's files, once per revision
+                code[rev] = f"{tmp}/code-{rev}"
+                os.makedirs(code[rev])
+                archive = subprocess.run(["git", "-C", here, "archive", rev], check=True, capture_output=True).stdout
+                subprocess.run(["tar", "-x", "-C", code[rev]], input=archive, check=True)
+
+        def knows_eager(folder):  # before --eager existed, eager was train.py's default
+            with open(os.path.join(folder, "train.py")) as fh:
+                return "eager: bool" in fh.read()
+
+        # the start, eager, by the first variant's train.py (an older train.py may not read a newer config)
+        first = code[variants[0].rpartition(":")[0]]
         subprocess.run(base + ["--scenario", scenario, "--method", method, "--episodes", str(warm), "--out", tmp,
-                               "--run-name", "eager"], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        with open(f"{tmp}/eager/progress.csv") as fh:
+                               "--run-name", "warm"] + (["--eager"] if knows_eager(first) else []),
+                       check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=first)
+        with open(f"{tmp}/warm/progress.csv") as fh:
             warm_updates = len(list(csv.DictReader(fh)))
-        shutil.copytree(f"{tmp}/eager", f"{tmp}/compiled")
         rates = {}
-        for name, flags in (("eager", []), ("compiled", ["--compile"])):
+        for name in variants:
+            rev, _, how = name.rpartition(":")
+            flags, env_vars = COMPILE_VARIANTS[how]
+            if not knows_eager(code[rev]):
+                flags = [f for f in flags if f != "--eager"]
+            folder = f"{tmp}/{name.replace(':', '-')}"
+            shutil.copytree(f"{tmp}/warm", folder)
             start = time.perf_counter()
-            subprocess.run(base + ["--resume", f"{tmp}/{name}", "--episodes", str(warm + episodes)] + flags,
-                           check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            subprocess.run(base + ["--resume", folder, "--episodes", str(warm + episodes)] + flags,
+                           check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                           env={**os.environ, **env_vars}, cwd=code[rev])
             total = time.perf_counter() - start
-            with open(f"{tmp}/{name}/progress.csv") as fh:
+            with open(f"{folder}/progress.csv") as fh:
                 rows = list(csv.DictReader(fh))[warm_updates:]
             first_s = float(rows[0]["collect_s"]) + float(rows[0]["learn_s"])
-            per_update = [float(r["env_steps_per_s"]) for r in rows[1:]]
-            stats = train.throughput(f"{tmp}/{name}/progress.csv", skip_updates=warm_updates + 1)
-            rates[name] = statistics.median(per_update)
-            print(f"  {name:<9} median {rates[name]:7.1f} env steps/s over {len(per_update)} updates "
-                  f"(overall {stats['env_steps_per_s']:.1f}); first update {first_s:.1f} s; process {total:.0f} s",
-                  flush=True)
-        print(f"  compiled / eager: {rates['compiled'] / rates['eager']:.2f}x (medians of this run)")
+            rest = rows[1:]
+            if not rest:
+                raise SystemExit(f"bench.py compile: {name} played a single update; raise --episodes")
+            stats = train.throughput(f"{folder}/progress.csv", skip_updates=warm_updates + 1)
+            rates[name] = statistics.median(float(r["env_steps_per_s"]) for r in rest)
+            collect = statistics.median(float(r["collect_s"]) for r in rest)
+            learn = statistics.median(float(r["learn_s"]) for r in rest)
+            print(f"  {name:<22} median {rates[name]:7.1f} env steps/s over {len(rest)} updates "
+                  f"(collect {collect * 1e3:.0f} ms, learn {learn * 1e3:.0f} ms; overall {stats['env_steps_per_s']:.1f}); "
+                  f"first update {first_s:.1f} s; process {total:.0f} s", flush=True)
+        for name in variants[1:]:  # ratios against the first variant
+            print(f"  {name} / {variants[0]}: {rates[name] / rates[variants[0]]:.2f}x (medians of this run)")
 
 
 # ---------------------------------------------------------------------------------- engine
@@ -397,6 +453,109 @@ def bench_parity(episodes: int, scenarios=None, policy_names=None) -> None:
                 print(f"    seed {d.seed}, step {d.step}: {d.what}: {d.detail}")
 
 
+# ----------------------------------------------------------------------------------- split
+def _unpack_revision(rev: str, folder: str) -> str:
+    """git revision `rev` of this repository, unpacked into folder/code-<rev> -> that folder."""
+    import os
+    import subprocess
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    target = os.path.join(folder, f"code-{rev}")
+    os.makedirs(target)
+    archive = subprocess.run(["git", "-C", here, "archive", rev], check=True, capture_output=True).stdout
+    subprocess.run(["tar", "-x", "-C", target], input=archive, check=True)
+    return target
+
+
+def _split_one(code: str, scenario: str, method: str, episodes: int, flags: list, warm: int = 300) -> None:
+    """In this process, with the train.py of folder `code`: a `warm`-episode start, then `episodes` more on
+    a resume, timed by wrappers around the model's forward, the engine's step, the collection and the
+    update (plain clocks, not cProfile). Prints one line of seconds per part and the lockstep step count."""
+    import collections
+    import os
+    import tempfile
+
+    sys.path.insert(0, code)
+    os.chdir(code)
+    import train
+
+    seconds, calls = collections.defaultdict(float), collections.Counter()
+
+    def timed(name, fn):
+        def wrapper(*a, **k):
+            start = time.perf_counter()
+            out = fn(*a, **k)
+            seconds[name] += time.perf_counter() - start
+            calls[name] += 1
+            return out
+        return wrapper
+
+    make_envs, build_learner = train.make_envs, train.build_learner
+
+    def timed_envs(args, n_envs=None):
+        envs = make_envs(args, n_envs)
+        envs.step = timed("engine", envs.step)
+        return envs
+
+    def timed_learner(args, dims):
+        cfg, model, critic, optimizer = build_learner(args, dims)
+        model.forward = timed("forward", model.forward)
+        return cfg, model, critic, optimizer
+
+    train.make_envs, train.build_learner = timed_envs, timed_learner
+    train.collect_rollout = timed("collect", train.collect_rollout)
+    train.a2c_update = timed("learn", train.a2c_update)
+    with tempfile.TemporaryDirectory() as tmp:
+        base = ["--learner-threads", "1", "--no-tensorboard"]
+        train.main(["--scenario", scenario, "--method", method, "--episodes", str(warm), "--out", tmp,
+                    "--run-name", "run"] + base + flags)  # the start, and any compile, not timed
+        seconds.clear(), calls.clear()
+        train.main(["--resume", f"{tmp}/run", "--episodes", str(warm + episodes)] + base + flags)
+    steps = calls["forward"]
+    print("SPLIT", steps, calls["collect"], *(f"{seconds[k]:.4f}" for k in ("collect", "forward", "engine", "learn")))
+
+
+def bench_split(episodes: int, scenario: str, method: str, variants, repeats: int) -> None:
+    """Where a training update's time goes, per lockstep step (one batched forward of the B streams),
+    for each variant (COMPILE_VARIANTS, optionally REV:NAME for git revision REV's train.py), each
+    in its own process, the variants interleaved `repeats` times; medians of the repeats."""
+    import os
+    import subprocess
+    import tempfile
+
+    here = os.path.abspath(__file__)
+    print(f"train.py --scenario {scenario} --method {method}, {episodes} episodes after a 300-episode start, "
+          f"1 torch thread; ms per lockstep step (median of {repeats})")
+    print(f"{'variant':<24}{'forward':>9}{'engine':>8}{'other':>7}{'collect':>9}{'update':>8}{'total':>8}{'ratio':>7}")
+    with tempfile.TemporaryDirectory() as tmp:
+        code = {"": os.path.dirname(here)}
+        for v in variants:
+            rev = v.rpartition(":")[0]
+            if rev not in code:
+                code[rev] = _unpack_revision(rev, tmp)
+        results = {v: [] for v in variants}
+        for _ in range(repeats):
+            for v in variants:
+                rev, _, how = v.rpartition(":")
+                flags, env_vars = COMPILE_VARIANTS[how]
+                with open(os.path.join(code[rev], "train.py")) as fh:
+                    if "eager: bool" not in fh.read():  # before --eager existed, eager was the default
+                        flags = [f for f in flags if f != "--eager"]
+                out = subprocess.run([sys.executable, here, "split", "--code", code[rev], "--scenario", scenario,
+                                      "--method", method, "--episodes", str(episodes), "--train-flags=" + " ".join(flags)],
+                                     check=True, capture_output=True, text=True, env={**os.environ, **env_vars})
+                line = [ln for ln in out.stdout.splitlines() if ln.startswith("SPLIT")][-1].split()
+                steps, (collect, forward, engine, learn) = int(line[1]), map(float, line[3:])
+                results[v].append([1e3 * x / steps for x in (forward, engine, collect - forward - engine, collect, learn,
+                                                              collect + learn)])
+        base_total = None
+        for v in variants:
+            med = [statistics.median(r[i] for r in results[v]) for i in range(6)]
+            base_total = base_total or med[5]
+            print(f"{v:<24}" + "".join(f"{x:>{w}.2f}" for x, w in zip(med, (9, 8, 7, 9, 8, 8)))
+                  + f"{base_total / med[5]:>6.2f}x")
+
+
 # --------------------------------------------------------------------------------- profile
 def _profiled():
     """(label, function) rows of bench_profile, outermost first: the indented rows are parts of the row above."""
@@ -442,7 +601,7 @@ def bench_profile(episodes: int, scenario: str, method: str, warm: int = 200, co
     import train
 
     base = ["--scenario", scenario, "--method", method, "--learner-threads", "1", "--no-tensorboard"]
-    base += ["--compile"] if compiled else []
+    base += ["--compile"] if compiled else ["--eager"]
     committed = os.path.join("results", "runs", f"{scenario}__{method}__0")
     with tempfile.TemporaryDirectory() as tmp:
         train.main(base + ["--episodes", "20", "--out", tmp, "--run-name", "startup"])  # start-up, not profiled
@@ -453,7 +612,7 @@ def bench_profile(episodes: int, scenario: str, method: str, warm: int = 200, co
             train.main(base + ["--episodes", str(warm), "--out", tmp, "--run-name", "run"])
             start_episodes = train.load_checkpoint(f"{tmp}/run")["episodes"]
             argv = ["--resume", f"{tmp}/run", "--episodes", str(start_episodes + episodes), "--learner-threads", "1"]
-            argv += ["--compile"] if compiled else []
+            argv += ["--compile"] if compiled else ["--eager"]
             source = f"continuing a fresh {warm}-episode run"
         profile = cProfile.Profile()
         start = time.perf_counter()
@@ -474,7 +633,8 @@ def bench_profile(episodes: int, scenario: str, method: str, warm: int = 200, co
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=["env", "lidar", "model", "train", "compile", "profile", "engine", "parity", "evaluate"], help="what to benchmark")
+    parser.add_argument("what", choices=["env", "lidar", "model", "train", "compile", "split", "profile", "engine", "parity",
+                                         "evaluate"], help="what to benchmark")
     parser.add_argument("--repeats", type=int, default=5, help="repeats; the median is printed")
     parser.add_argument("--steps", type=int, default=300, help="env steps (env) or states (lidar) per repeat")
     parser.add_argument("--episodes", type=int, default=1200, help="training episodes per repeat (train), "
@@ -482,6 +642,12 @@ def main() -> None:
     parser.add_argument("--scenario", default="merge", help="scenario of compile (default: merge)")
     parser.add_argument("--method", default="intnet", help="method of compile (default: intnet)")
     parser.add_argument("--compile", action="store_true", help="profile: train with --compile (torch.compile)")
+    parser.add_argument("--variants", default="eager,compile",
+                        help=f"compile: comma-separated ways to run train.py, of {', '.join(COMPILE_VARIANTS)}, each "
+                             "optionally as REV:NAME (git revision REV's train.py); ratios against the first "
+                             "(default: eager,compile)")
+    parser.add_argument("--code", help=argparse.SUPPRESS)  # split: the child process's train.py folder
+    parser.add_argument("--train-flags", default="", help=argparse.SUPPRESS)  # split: the child's train.py flags
     args = parser.parse_args()
     if args.repeats < 1 or args.steps < 1 or args.episodes < 1:
         parser.error("--repeats, --steps and --episodes must be positive integers")
@@ -494,7 +660,12 @@ def main() -> None:
     elif args.what == "train":
         bench_train(args.episodes, args.repeats)
     elif args.what == "compile":
-        bench_compile(args.episodes, args.scenario, args.method)
+        bench_compile(args.episodes, args.scenario, args.method, variants=tuple(args.variants.split(",")))
+    elif args.what == "split" and args.code:
+        _split_one(args.code, args.scenario, args.method, args.episodes, args.train_flags.split())
+    elif args.what == "split":
+        bench_split(args.episodes, args.scenario, args.method, tuple(args.variants.split(",")),
+                    args.repeats if "--repeats" in sys.argv else 2)
     elif args.what == "profile":
         bench_profile(args.episodes if "--episodes" in sys.argv else 400, args.scenario, args.method, compiled=args.compile)
     elif args.what == "engine":

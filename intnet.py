@@ -327,6 +327,19 @@ class ObservationEncoder(nn.Module):
 # ----------------------------------------------------------------------------------------------
 # Eq. (5): graph attention
 # ----------------------------------------------------------------------------------------------
+def project(h: Tensor, W: Tensor) -> Tensor:
+    """W h of Eq. (5) for every node and head: h (..., [1,] N, F_in) @ W (..., F_in, F_out).
+
+    GATLayer's K heads share their input (a head axis of size 1 on h, K on W): their K projections
+    are then one (rows, F_in) @ (F_in, K * F_out) matrix product instead of B * K products of N rows
+    each (the same sums; batched products of a few rows cost most of the step on a CPU)."""
+    if h.dim() >= 3 and h.shape[-3] == 1 and W.dim() == 3:
+        k, f_in, f_out = W.shape
+        flat = h.squeeze(-3) @ W.transpose(0, 1).reshape(f_in, k * f_out)      # (..., N, K * F_out)
+        return flat.unflatten(-1, (k, f_out)).transpose(-3, -2)               # (..., K, N, F_out)
+    return h @ W
+
+
 def gat_attention(h: Tensor, W: Tensor, a: Tensor, adj: Tensor, senders: Optional[Tensor] = None):
     """Eq. (5): one graph-attention head, exactly as written in the paper.
 
@@ -343,18 +356,20 @@ def gat_attention(h: Tensor, W: Tensor, a: Tensor, adj: Tensor, senders: Optiona
     ->  h_prime (..., N, F_out), alpha (..., N, N)
     Leading axes broadcast (GATLayer uses one for the heads).
     """
-    Wh = h @ W                                                # (..., N, F_out)
+    Wh = project(h, W)                                        # (..., N, F_out)
     f_out = W.shape[-1]
     # a^T [W h_i || W h_j] = a_recv . W h_i + a_send . W h_j, computed once per node instead of per pair
-    score_recv = Wh @ a[..., :f_out, None]                    # (..., N, 1)
-    score_send = Wh @ a[..., f_out:, None]                    # (..., N, 1)
+    # (as products summed over the features: a matrix product of one column would be a tiny GEMM per head)
+    a_recv, a_send = a[..., None, :f_out], a[..., None, f_out:]
+    score_recv = (Wh * a_recv).sum(-1, keepdim=True)          # (..., N, 1)
+    score_send = (Wh * a_send).sum(-1, keepdim=True)          # (..., N, 1)
     n = h.shape[-2]
     eye = torch.eye(n, dtype=torch.bool, device=h.device)
     if senders is None:
         e = F.leaky_relu(score_recv + score_send.transpose(-1, -2), negative_slope=0.2)   # (..., N, N)
     else:  # links j -> i carry the old W h_j; the self loop keeps the current W h_i
-        Ws = senders @ W
-        e_links = F.leaky_relu(score_recv + (Ws @ a[..., f_out:, None]).transpose(-1, -2), negative_slope=0.2)
+        Ws = project(senders, W)
+        e_links = F.leaky_relu(score_recv + (Ws * a_send).sum(-1, keepdim=True).transpose(-1, -2), negative_slope=0.2)
         e = torch.where(eye, F.leaky_relu(score_recv + score_send, negative_slope=0.2), e_links)
     weight = torch.where(eye, 1.0, adj.to(e.dtype))           # N(i) u {i}: self always included (choice 12)
     # Softmax restricted to the neighbourhood, written as weight * exp so that a 0/1 graph gives Eq. (5)

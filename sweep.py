@@ -391,8 +391,8 @@ def build_parser() -> argparse.ArgumentParser:
                              "longer resumes")
     parser.add_argument("--compile", action="store_true",
                         help="pass --compile (torch.compile of the model) to every train.py command, starts and "
-                             "resumes: faster IntNet runs after a compile of a minute or two per process; not part "
-                             "of a run or its folder name")
+                             "resumes, whatever the method (IntNet and MAGIC compile without it: train.py's default); "
+                             "not part of a run or its folder name")
     parser.add_argument("--train-flags", default="",
                         help="extra train.py flags for runs that start, one string (write a single flag as "
                              "--train-flags=--table-v; several: --train-flags '--backend highway-env --table-v')")

@@ -199,10 +199,11 @@ class Args:
     """torch threads of the training process (0 = one per core: the lockstep batch of B*N agents runs
     about 1.1x faster on 2 threads than on 1; the engine itself uses one core)"""
     compile: bool = False
-    """torch.compile the model's forward (PyTorch's inductor: about 1.9x faster IntNet training on this
-    project's CPUs, bench.py compile, after a compile of seconds to a minute at each start and resume).
-    The same equations; float rounding differs, so a compiled run is not bit-identical to an
-    eager run of the same seed. Given per process, not saved: a --resume compiles only with --compile"""
+    """torch.compile the model's forward whatever the method (the default already compiles IntNet's and
+    MAGIC's, COMPILED_BY_DEFAULT; the other models have nothing to fuse: bench.py compile)"""
+    eager: bool = False
+    """never torch.compile: run the model eagerly (bit for bit as any eager run of the same seed and code; a
+    compiled run differs from it by float rounding). --compile and --eager are per process, not saved"""
     checkpoint_every: int = 500
     """write runs/.../checkpoint.pt every this many episodes (and always at the end)"""
     run_name: Optional[str] = None
@@ -324,6 +325,8 @@ def parse_args(argv=None) -> tuple[Args, set]:
     if args.algo == "ppo" and args.ppo_minibatches > args.streams:
         problems.append(f"--ppo-minibatches {args.ppo_minibatches} must not exceed --streams {args.streams} "
                         f"(each slice holds whole streams)")
+    if args.compile and args.eager:
+        problems.append("--compile and --eager contradict each other: give one of them (neither: IntNet and MAGIC compile)")
     problems += channel_problems(args.channel_loss, args.channel_delay, args.channel_model, args.channel_burst_length)
     if problems:
         parser.error("; ".join(problems))
@@ -961,18 +964,19 @@ class _StopRequest:
 # Main loop.
 # ----------------------------------------------------------------------------------------------
 def resolve_resume(args: Args, explicit: set) -> tuple[Args, dict]:
-    """Continue a run: its saved config wins; only --episodes (the budget) may change, and --compile
-    (speed, not the equations) is this process's own."""
+    """Continue a run: its saved config wins; only --episodes (the budget) may change, and --compile /
+    --eager (speed, not the equations) are this process's own."""
     ckpt = load_checkpoint(args.resume)
     if ckpt.get("policy_only"):
         raise ValueError(f"{args.resume} holds the policy only (no optimiser or RNG state: a slimmed committed run), "
                          f"which evaluates but cannot continue exactly; retrain it with the command in its "
                          f"commands.txt, or take its full checkpoint from git history (docs/reproducing.md)")
     saved = saved_args(ckpt["config"])
-    for name in sorted(explicit - {"resume", "episodes", "compile"}):
+    for name in sorted(explicit - {"resume", "episodes", "compile", "eager"}):
         if getattr(args, name) != getattr(saved, name):
             raise ValueError(f"--{name.replace('_', '-')} {getattr(args, name)} conflicts with the "
-                             f"resumed run's value {getattr(saved, name)}; only --episodes (and --compile, given per process) may change on --resume")
+                             f"resumed run's value {getattr(saved, name)}; only --episodes (and --compile / --eager, "
+                             f"given per process) may change on --resume")
     if ("episodes" in explicit and saved.lr_schedule != "constant" and args.episodes > saved.episodes
             and ckpt["episodes"] >= saved.episodes):
         raise ValueError(f"{args.resume} finished its {saved.lr_schedule} lr schedule at {saved.episodes} episodes "
@@ -980,7 +984,7 @@ def resolve_resume(args: Args, explicit: set) -> tuple[Args, dict]:
                          f"--episodes {args.episodes} instead")
     if "episodes" in explicit:
         saved.episodes = args.episodes
-    saved.compile = args.compile  # how this process runs, not a property of the run
+    saved.compile, saved.eager = args.compile, args.eager  # how this process runs, not a property of the run
     saved.resume = args.resume
     return saved, ckpt
 
@@ -1021,9 +1025,39 @@ def open_run(args: Args, explicit: frozenset) -> tuple[Args, Optional[dict], Opt
     return args, ckpt, init, run_dir, dims
 
 
+COMPILED_BY_DEFAULT = ("intnet", "magic")
+"""Methods whose forward train.py compiles unless --eager: IntNet 1.4-1.9x and MAGIC 1.4x faster training
+with PyTorch's inductor, No-Comm 1.02x (docs/benchmarks.md#compile)."""
+
+
+def compiles(args: Args) -> bool:
+    """Whether this process runs the model through torch.compile: --compile, else the method's default,
+    never with --eager (nor when PyTorch's own TORCH_COMPILE_DISABLE=1 turns compiling off)."""
+    return not args.eager and (args.compile or args.method in COMPILED_BY_DEFAULT)
+
+
+def compile_disabled() -> bool:
+    """PyTorch's own switch: TORCH_COMPILE_DISABLE=1 makes every torch.compile run eagerly (the test suite sets it)."""
+    import torch._dynamo
+
+    return bool(torch._dynamo.config.disable)
+
+
+def compile_problem(args: Args) -> Optional[str]:
+    """Why this process cannot compile the model (inductor on a CPU builds C++: it needs a compiler), or None."""
+    import shutil
+
+    if not compiles(args) or compile_disabled():
+        return None
+    if not any(shutil.which(c) for c in (os.environ.get("CXX", ""), "g++", "clang++", "c++") if c):
+        return (f"torch.compile of the model ({'--compile' if args.compile else f'the default for --method {args.method}'}) "
+                f"needs a C++ compiler (g++ or clang++) on PATH, none found: install one, or pass --eager")
+    return None
+
+
 def build_learner(args: Args, dims: dict):
-    """The model (seeded), the centralised critic (--critic central) and the optimiser over both; --compile
-    compiles the model's forward. -> (model config, model, critic or None, optimizer)"""
+    """The model (seeded), the centralised critic (--critic central) and the optimiser over both; the model's
+    forward compiled where compiles(args). -> (model config, model, critic or None, optimizer)"""
     # Seeding (learner side): python, numpy, torch. Rollout seeds derive from (seed, episode index).
     random.seed(args.seed)
     np.random.seed(args.seed)
@@ -1036,7 +1070,7 @@ def build_learner(args: Args, dims: dict):
 
         critic = learner.CentralCritic(dims["obs_dim"], cfg.enc_hid_size)
     optimizer = make_optimizer(model, args, critic)
-    if args.compile:  # the module's own forward, compiled: its parameters and state_dict stay as they are
+    if compiles(args):  # the module's own forward, compiled: its parameters and state_dict stay as they are
         from torch._inductor import config as inductor_config
 
         # Random draws (actions, Gumbel noise) from torch's global generator as in eager mode, never from
@@ -1155,6 +1189,10 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
     except ValueError as err:  # RunError, DamagedRun, a --resume conflict, an unsupported CAV count
         print(f"train.py: error: {err}", file=sys.stderr)
         return EXIT_BAD_ARGS
+    problem = compile_problem(args)
+    if problem:
+        print(f"train.py: error: {problem}", file=sys.stderr)
+        return EXIT_BAD_ARGS
     ckpt_path = os.path.join(run_dir, "checkpoint.pt")
     torch.set_num_threads(args.learner_threads or available_cores())
     stop = _StopRequest()  # Ctrl-C and `kill` / a scheduler's stop: the same clean path
@@ -1169,6 +1207,10 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
         if not engine.compiled_cache_exists():
             print("train.py: compiling the engine (numba), once per machine, about 35 s; later runs start in seconds",
                   file=sys.stderr, flush=True)
+    if compiles(args) and not compile_disabled():
+        print(f"train.py: the first update compiles the model (torch.compile{'' if args.compile else f', the default for {args.method}'}; "
+              f"--eager skips it): a few minutes the first time on a machine, seconds once PyTorch's cache holds it",
+              file=sys.stderr, flush=True)
     envs = make_envs(args)  # the B streams; every update starts each one at a fresh episode
     progress = restore(ckpt, init, args, model, critic, optimizer, envs)
     config = {"args": dataclasses.asdict(args), "model_config": dataclasses.asdict(cfg), **dims,

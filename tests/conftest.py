@@ -1,7 +1,14 @@
 """Shared test helpers: the model tests' masks and step loop, the env tests' vehicle placement."""
 
-import pytest
-import torch
+import os
+
+# The suite runs every model eagerly, as train.py --eager does (train.py compiles IntNet and MAGIC by default,
+# and a cold compile costs minutes per shape): PyTorch's own switch, read when torch is imported, and
+# inherited by the train.py / evaluate.py subprocesses. The compile tests (test_train.py) remove it again.
+os.environ["TORCH_COMPILE_DISABLE"] = "1"
+
+import pytest  # noqa: E402
+import torch  # noqa: E402
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -28,8 +28,12 @@ TINY = ["--scenario", "intersection", "--batch-size", "10", "--streams", "2", "-
 TIMING_COLUMNS = {"wall_s", "collect_s", "learn_s", "episodes_per_s", "env_steps_per_s"}
 
 
-def run_train(*flags, timeout=240):
-    return subprocess.run([sys.executable, "train.py", *flags], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+def run_train(*flags, timeout=240, compiling=False):
+    """train.py in a subprocess; compiling: without the suite's TORCH_COMPILE_DISABLE (conftest.py), so that
+    torch.compile compiles."""
+    env = {k: v for k, v in os.environ.items() if not (compiling and k == "TORCH_COMPILE_DISABLE")}
+    return subprocess.run([sys.executable, "train.py", *flags], cwd=ROOT, capture_output=True, text=True, timeout=timeout,
+                          env=env)
 
 
 def read_rows(run_dir):
@@ -128,17 +132,19 @@ def test_resume_continues_exactly_and_same_seed_same_run(short_run, tmp_path):
 
 
 def test_compiled_resume_continues_the_same_run_up_to_float_rounding(tmp_path):
-    """--compile (torch.compile of the model's forward) changes speed, not the equations nor the
-    random draws: resumed from one checkpoint, the compiled and the eager run log the same updates
+    """torch.compile of the model's forward (IntNet's default) changes speed, not the equations nor the
+    random draws: resumed from one checkpoint, the compiled and the --eager run log the same updates
     (losses to float rounding, the same episodes) and end at the same parameters; a resume may
-    switch it on, and the checkpoint's parameter names stay the module's."""
-    first = run_train(*TINY, "--episodes", "4", "--out", str(tmp_path))
+    switch it on or off, and the checkpoint's parameter names stay the module's."""
+    first = run_train(*TINY, "--episodes", "4", "--out", str(tmp_path), "--eager", compiling=True)
     assert first.returncode == 0, first.stderr
+    assert "compiles the model" not in first.stderr
     eager, compiled = tmp_path / "intersection__intnet__0", tmp_path / "compiled"
     shutil.copytree(eager, compiled)
-    assert run_train("--resume", str(eager), "--episodes", "8").returncode == 0
-    result = run_train("--resume", str(compiled), "--episodes", "8", "--compile", timeout=600)
+    assert run_train("--resume", str(eager), "--episodes", "8", "--eager", compiling=True).returncode == 0
+    result = run_train("--resume", str(compiled), "--episodes", "8", timeout=600, compiling=True)  # the default
     assert result.returncode == 0, result.stderr
+    assert "the first update compiles the model (torch.compile, the default for intnet" in result.stderr
     rows_e, rows_c = read_rows(eager), read_rows(compiled)
     assert len(rows_e) == len(rows_c) > 1
     for a, b in zip(rows_e, rows_c):
@@ -148,6 +154,23 @@ def test_compiled_resume_continues_the_same_run_up_to_float_rounding(tmp_path):
     pe, pc = params(eager), params(compiled)
     assert pe.keys() == pc.keys()
     assert all(torch.allclose(pe[k], pc[k], rtol=1e-4, atol=1e-6) for k in pe)
+
+
+def test_compiled_by_default_where_it_pays_and_eager_one_flag_away(monkeypatch):
+    """IntNet and MAGIC compile unless --eager; the models with nothing to fuse run eagerly unless --compile;
+    both flags at once are refused in one line; without a C++ compiler the error names --eager."""
+    def args(*flags):
+        return train.parse_args(["--scenario", "intersection", *flags])[0]
+
+    assert train.compiles(args()) and train.compiles(args("--method", "magic"))
+    assert not train.compiles(args("--eager")) and not train.compiles(args("--method", "nocomm"))
+    assert train.compiles(args("--method", "nocomm", "--compile"))
+    result = run_train("--scenario", "intersection", "--compile", "--eager")
+    assert result.returncode == 2 and "--compile and --eager contradict each other" in result.stderr
+    monkeypatch.setattr(train, "compile_disabled", lambda: False)
+    monkeypatch.setattr("shutil.which", lambda name: None)
+    assert "needs a C++ compiler" in train.compile_problem(args()) and "--eager" in train.compile_problem(args())
+    assert train.compile_problem(args("--eager")) is None
 
 
 def test_rerun_refuses_to_overwrite(short_run):
