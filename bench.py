@@ -3,6 +3,7 @@
     python bench.py env     # env steps/s: this project's env vs stock highway-env + LidarObservation
     python bench.py lidar   # one LiDAR pass: vectorised vs highway-env's LidarObservation, same state
     python bench.py model   # IntNet forward+backward agent-steps/s on a 200-step rollout batch
+    python bench.py gemm    # float32 matrix-product GFLOP/s of one thread, at the shapes of IntNet's step
     python bench.py train   # training env steps/s (learning included), engine vs highway-env backend
     python bench.py compile # train.py --compile vs eager (--variants: inductor's options), IntNet, from one checkpoint
     python bench.py split   # ms per lockstep step: forward, engine, update; --variants as compile (REV:NAME too)
@@ -453,6 +454,63 @@ def bench_parity(episodes: int, scenarios=None, policy_names=None) -> None:
                 print(f"    seed {d.seed}, step {d.step}: {d.what}: {d.detail}")
 
 
+# ------------------------------------------------------------------------------------ gemm
+GEMM_SHAPES = ((64, 128, 512), (64, 256, 512), (64, 133, 128), (64, 128, 128), (128, 64, 512), (512, 64, 128),
+               (256, 128, 512), (1024, 128, 512))
+"""(M, K, N) of matrix products IntNet's step makes at B = 16 streams x N = 4 CAVs (64 rows: the LSTM cell's
+gates, f_obs and the GAT projections; K = 64: their weight gradients), and larger M for comparison"""
+
+
+def bench_gemm(repeats: int, calls: int = 2000) -> None:
+    """The matrix-product rate of one torch thread (float32, GFLOP/s) for the shapes of GEMM_SHAPES:
+    how fast the arithmetic that the equations fix can run on this core."""
+    import torch
+
+    torch.set_num_threads(1)
+    print(f"float32 matrix products, 1 torch thread: GFLOP/s, median of {repeats} x {calls} products")
+    for m, k, n in GEMM_SHAPES:
+        a, b = torch.randn(m, k), torch.randn(k, n)
+        for _ in range(50):
+            a @ b
+
+        def run(a=a, b=b):
+            start = time.perf_counter()
+            for _ in range(calls):
+                a @ b
+            return 2 * m * k * n * calls / 1e9, time.perf_counter() - start
+
+        rate = _median_rate(run, repeats)
+        print(f"  ({m} x {k}) x ({k} x {n}): {rate:6.1f} GFLOP/s, {2 * m * k * n / rate / 1e3:7.1f} us per product")
+    _intnet_step_flops()
+
+
+def _intnet_step_flops(obs_dim: int = 135, streams: int = 16, n_agents: int = 4, steps: int = 30) -> None:
+    """The matrix-product FLOPs of one lockstep step of IntNet (Table V sizes, the intersection's observation,
+    B = 16 streams x N = 4 CAVs, every link open), forward and backward as training runs them, counted by
+    torch.utils.flop_counter over a `steps`-step rollout and its backward pass."""
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    import intnet
+
+    torch.manual_seed(0)
+    model = intnet.IntNet(obs_dim, 5)
+    obs, comm = torch.randn(streams, n_agents, obs_dim), torch.ones(streams, n_agents, n_agents, dtype=torch.bool)
+    active = torch.ones(streams, n_agents, dtype=torch.bool)
+    counter = FlopCounterMode(display=False)
+    with counter:
+        state, loss = model.initial_state(streams, n_agents), 0.0
+        for _ in range(steps):
+            out, state = model(obs, state, comm, active)
+            loss = loss + out.log_prob.sum() + out.value.sum() + out.predicted_next_obs.sum()
+        forward = counter.get_total_flops()
+        loss.backward()
+    total = counter.get_total_flops()
+    print(f"IntNet, one lockstep step of {streams} streams x {n_agents} CAVs (obs {obs_dim}): "
+          f"{forward / steps / 1e6:.0f} MFLOP of matrix products forward, {(total - forward) / steps / 1e6:.0f} backward "
+          f"(torch.utils.flop_counter over {steps} steps)")
+
+
 # ----------------------------------------------------------------------------------- split
 def _unpack_revision(rev: str, folder: str) -> str:
     """git revision `rev` of this repository, unpacked into folder/code-<rev> -> that folder."""
@@ -633,8 +691,8 @@ def bench_profile(episodes: int, scenario: str, method: str, warm: int = 200, co
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("what", choices=["env", "lidar", "model", "train", "compile", "split", "profile", "engine", "parity",
-                                         "evaluate"], help="what to benchmark")
+    parser.add_argument("what", choices=["env", "lidar", "model", "gemm", "train", "compile", "split", "profile", "engine",
+                                         "parity", "evaluate"], help="what to benchmark")
     parser.add_argument("--repeats", type=int, default=5, help="repeats; the median is printed")
     parser.add_argument("--steps", type=int, default=300, help="env steps (env) or states (lidar) per repeat")
     parser.add_argument("--episodes", type=int, default=1200, help="training episodes per repeat (train), "
@@ -661,6 +719,8 @@ def main() -> None:
         bench_train(args.episodes, args.repeats)
     elif args.what == "compile":
         bench_compile(args.episodes, args.scenario, args.method, variants=tuple(args.variants.split(",")))
+    elif args.what == "gemm":
+        bench_gemm(args.repeats)
     elif args.what == "split" and args.code:
         _split_one(args.code, args.scenario, args.method, args.episodes, args.train_flags.split())
     elif args.what == "split":

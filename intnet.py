@@ -332,7 +332,8 @@ def project(h: Tensor, W: Tensor) -> Tensor:
 
     GATLayer's K heads share their input (a head axis of size 1 on h, K on W): their K projections
     are then one (rows, F_in) @ (F_in, K * F_out) matrix product instead of B * K products of N rows
-    each (the same sums; batched products of a few rows cost most of the step on a CPU)."""
+    each (the same sums, rounded differently; batched products of a few rows cost far more than their
+    arithmetic on a CPU)."""
     if h.dim() >= 3 and h.shape[-3] == 1 and W.dim() == 3:
         k, f_in, f_out = W.shape
         flat = h.squeeze(-3) @ W.transpose(0, 1).reshape(f_in, k * f_out)      # (..., N, K * F_out)

@@ -1209,7 +1209,7 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
                   file=sys.stderr, flush=True)
     if compiles(args) and not compile_disabled():
         print(f"train.py: the first update compiles the model (torch.compile{'' if args.compile else f', the default for {args.method}'}; "
-              f"--eager skips it): a few minutes the first time on a machine, seconds once PyTorch's cache holds it",
+              f"--eager skips it): a minute or two the first time on a machine, seconds once PyTorch's cache holds it",
               file=sys.stderr, flush=True)
     envs = make_envs(args)  # the B streams; every update starts each one at a fresh episode
     progress = restore(ckpt, init, args, model, critic, optimizer, envs)
