@@ -294,36 +294,22 @@ def bench_compile(episodes: int, scenario: str = "merge", method: str = "intnet"
     if unknown:
         raise SystemExit(f"bench.py compile: unknown variant(s) {', '.join(unknown)}; valid: {', '.join(COMPILE_VARIANTS)}, "
                          f"each optionally as REV:NAME (a git revision's train.py)")
-    here = os.path.dirname(os.path.abspath(__file__))
     base = [sys.executable, "train.py", "--learner-threads", "1", "--no-tensorboard"]
     print(f"train.py --scenario {scenario} --method {method}: {', '.join(variants)}; {episodes} episodes each, "
           f"continued from one {warm}-episode checkpoint; env steps/s, learning included")
     with tempfile.TemporaryDirectory() as tmp:
-        code = {"": here}
-        for rev in dict.fromkeys(v.rpartition(":")[0] for v in variants):
-            if rev not in code:  # that revision's files, once per revision
-                code[rev] = f"{tmp}/code-{rev}"
-                os.makedirs(code[rev])
-                archive = subprocess.run(["git", "-C", here, "archive", rev], check=True, capture_output=True).stdout
-                subprocess.run(["tar", "-x", "-C", code[rev]], input=archive, check=True)
-
-        def knows_eager(folder):  # before --eager existed, eager was train.py's default
-            with open(os.path.join(folder, "train.py")) as fh:
-                return "eager: bool" in fh.read()
-
+        code = _variant_code(variants, tmp)
         # the start, eager, by the first variant's train.py (an older train.py may not read a newer config)
         first = code[variants[0].rpartition(":")[0]]
         subprocess.run(base + ["--scenario", scenario, "--method", method, "--episodes", str(warm), "--out", tmp,
-                               "--run-name", "warm"] + (["--eager"] if knows_eager(first) else []),
+                               "--run-name", "warm"] + _variant_flags(first, "eager")[0],
                        check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=first)
         with open(f"{tmp}/warm/progress.csv") as fh:
             warm_updates = len(list(csv.DictReader(fh)))
         rates = {}
         for name in variants:
             rev, _, how = name.rpartition(":")
-            flags, env_vars = COMPILE_VARIANTS[how]
-            if not knows_eager(code[rev]):
-                flags = [f for f in flags if f != "--eager"]
+            flags, env_vars = _variant_flags(code[rev], how)
             folder = f"{tmp}/{name.replace(':', '-')}"
             shutil.copytree(f"{tmp}/warm", folder)
             start = time.perf_counter()
@@ -525,6 +511,29 @@ def _unpack_revision(rev: str, folder: str) -> str:
     return target
 
 
+def _variant_code(variants, folder: str) -> dict:
+    """{revision: folder of its files} for the REV:NAME variants ('' = this checkout), each unpacked once."""
+    import os
+
+    code = {"": os.path.dirname(os.path.abspath(__file__))}
+    for variant in variants:
+        rev = variant.rpartition(":")[0]
+        if rev not in code:
+            code[rev] = _unpack_revision(rev, folder)
+    return code
+
+
+def _variant_flags(code: str, how: str) -> tuple[list, dict]:
+    """COMPILE_VARIANTS[how] for the train.py in folder `code`: one older than --eager runs eagerly without it."""
+    import os
+
+    flags, env_vars = COMPILE_VARIANTS[how]
+    with open(os.path.join(code, "train.py")) as fh:
+        if "eager: bool" not in fh.read():
+            flags = [f for f in flags if f != "--eager"]
+    return flags, env_vars
+
+
 def _split_one(code: str, scenario: str, method: str, episodes: int, flags: list, warm: int = 300) -> None:
     """In this process, with the train.py of folder `code`: a `warm`-episode start, then `episodes` more on
     a resume, timed by wrappers around the model's forward, the engine's step, the collection and the
@@ -586,19 +595,12 @@ def bench_split(episodes: int, scenario: str, method: str, variants, repeats: in
           f"1 torch thread; ms per lockstep step (median of {repeats})")
     print(f"{'variant':<24}{'forward':>9}{'engine':>8}{'other':>7}{'collect':>9}{'update':>8}{'total':>8}{'ratio':>7}")
     with tempfile.TemporaryDirectory() as tmp:
-        code = {"": os.path.dirname(here)}
-        for v in variants:
-            rev = v.rpartition(":")[0]
-            if rev not in code:
-                code[rev] = _unpack_revision(rev, tmp)
+        code = _variant_code(variants, tmp)
         results = {v: [] for v in variants}
         for _ in range(repeats):
             for v in variants:
                 rev, _, how = v.rpartition(":")
-                flags, env_vars = COMPILE_VARIANTS[how]
-                with open(os.path.join(code[rev], "train.py")) as fh:
-                    if "eager: bool" not in fh.read():  # before --eager existed, eager was the default
-                        flags = [f for f in flags if f != "--eager"]
+                flags, env_vars = _variant_flags(code[rev], how)
                 out = subprocess.run([sys.executable, here, "split", "--code", code[rev], "--scenario", scenario,
                                       "--method", method, "--episodes", str(episodes), "--train-flags=" + " ".join(flags)],
                                      check=True, capture_output=True, text=True, env={**os.environ, **env_vars})
