@@ -86,6 +86,10 @@ class Args:
     the committed results/reference/ are reused"""
     episodes: int = 100
     """test episodes per run (the paper: 100)"""
+    first_episode: int = 0
+    """index of the first test episode: the episodes are i = first..first+episodes-1 (env seeds 10**9 + i). The
+    committed tables use 0; any other value plays test seeds the tables never saw (a held-out check that a
+    result is not a property of 100 particular seeds), cached apart, for the runs and the reference policies alike"""
     greedy: bool = False
     """argmax actions/gates and no Gumbel noise (default: actions sampled from the policy, as in training)"""
     workers: int = 0
@@ -148,6 +152,24 @@ class Args:
     """--channel-sweep: comma-separated delays d (steps)"""
 
 
+def episode_indices(args: Args) -> range:
+    """The test episodes' indices i (env seed 10**9 + i): --first-episode .. --first-episode + --episodes - 1."""
+    return range(args.first_episode, args.first_episode + args.episodes)
+
+
+def seeds_label(args: Args) -> str:
+    """'env seeds 10**9+i' for the committed test episodes (i = 0..), else the exact range of held-out seeds."""
+    if args.first_episode == 0:
+        return f"env seeds {train.EVAL_SEED_OFFSET}+i"
+    first = train.EVAL_SEED_OFFSET + args.first_episode
+    return f"held-out env seeds {first}..{first + args.episodes - 1}"
+
+
+def episodes_suffix(args: Args) -> str:
+    """Cache-name part of the test episodes: '100' for the committed ones, '100from1000' for held-out ones."""
+    return f"{args.episodes}" + ("" if args.first_episode == 0 else f"from{args.first_episode}")
+
+
 def parse_sweep(text: str, kind, name: str) -> list:
     """'0,0.1,0.2' -> [0.0, 0.1, 0.2]; ValueError naming the flag on a bad entry."""
     try:
@@ -181,6 +203,9 @@ def parse_args(argv=None) -> Args:
         parser.error(f"--scenario must be one of {', '.join(train.SCENARIO_NAMES)}, got {args.scenario!r}")
     if args.episodes <= 0:
         parser.error(f"--episodes must be a positive integer, got {args.episodes}")
+    if args.first_episode < 0 or args.first_episode + args.episodes > 10**9:
+        parser.error(f"--first-episode must be >= 0 with --first-episode + --episodes <= 10**9 (env seeds stay below "
+                     f"2 * 10**9), got {args.first_episode}")
     if args.workers < 0 or args.render_episode < 0 or args.curve_window <= 0:
         parser.error("--workers and --render-episode must be >= 0 and --curve-window positive")
     problems = train.channel_problems(args.channel_loss, args.channel_delay, args.channel_model, args.channel_burst_length)
@@ -604,7 +629,7 @@ def evaluate_run(run: dict, args: Args, channel: Optional[dict] = None) -> dict:
     mode = "greedy" if args.greedy else "sampled"
     suffix = "" if label == "none" else f"_ch-{label}"
     suffix += "" if args.backend == "highway-env" else f"_{args.backend}"
-    cache = os.path.join(run["dir"], f"eval_{mode}_{args.episodes}{suffix}.json")
+    cache = os.path.join(run["dir"], f"eval_{mode}_{episodes_suffix(args)}{suffix}.json")
     digest = checkpoint_digest(run["checkpoint"])
     if not args.force and os.path.exists(cache):
         with open(cache) as fh:
@@ -617,7 +642,7 @@ def evaluate_run(run: dict, args: Args, channel: Optional[dict] = None) -> dict:
                          f"which exists on the engine only: evaluate it with --backend engine")
     spec = {**spec, "backend": args.backend}
     cfg = {**cfg, **channel}  # older checkpoints have no channel fields: IntNetConfig's defaults are "no channel"
-    tasks = [(i, args.greedy) for i in range(args.episodes)]
+    tasks = [(i, args.greedy) for i in episode_indices(args)]
     bar = dict(total=len(tasks), unit="ep", desc=run["name"], dynamic_ncols=True, leave=False)
     if args.backend == "engine" and label == "none":  # one batch of all the test episodes (run_episodes_batched)
         import engine
@@ -698,7 +723,7 @@ def summarise(episodes: list[dict], args: Args, reward_type: Optional[str] = Non
     delivered = [p["delivered_fraction"] for p in per_episode if p["delivered_fraction"] is not None]
     result = {
         "mode": mode, "episodes": len(episodes),
-        "eval_seeds": f"{train.EVAL_SEED_OFFSET}..{train.EVAL_SEED_OFFSET + len(episodes) - 1}",
+        "eval_seeds": f"{train.EVAL_SEED_OFFSET + args.first_episode}..{train.EVAL_SEED_OFFSET + args.first_episode + len(episodes) - 1}",
         "arrival_rate": 100.0 * np.mean([p["arrived_all"] for p in per_episode]),
         "collision_rate": 100.0 * np.mean([p["collided"] for p in per_episode]),
         "team_return": float(np.mean([p["team_return"] for p in per_episode])),
@@ -779,7 +804,7 @@ def source_fingerprint(backend: str = "highway-env", folder: Optional[str] = Non
 
 
 def reference_cache(results: str, scenario: str, n: int, name: str, args: Args) -> str:
-    stem = f"{args.env_version}_{scenario}-n{n}__{name.replace(':', '-')}_{args.episodes}"
+    stem = f"{args.env_version}_{scenario}-n{n}__{name.replace(':', '-')}_{episodes_suffix(args)}"
     stem += "" if args.backend == "highway-env" else f"_{args.backend}"
     return os.path.join(results, "reference", stem + ".json")
 
@@ -824,7 +849,7 @@ def evaluate_references(wanted: list[tuple[str, int, str]], args: Args) -> dict:
     cells = ", ".join(f"{sc} n={n}" for sc, n in dict.fromkeys((sc, n) for sc, n, _ in todo))
     print(f"reference policies: {len(todo)} to evaluate ({cells}), {args.episodes} test episodes each; "
           f"cached under {os.path.join(args.results, 'reference')}", file=sys.stderr)
-    tasks = [(sc, n, args.env_version, name, i, args.backend) for sc, n, name in todo for i in range(args.episodes)]
+    tasks = [(sc, n, args.env_version, name, i, args.backend) for sc, n, name in todo for i in episode_indices(args)]
     workers = min(args.workers or train.available_cores(), len(tasks))
     pool = None if workers == 1 else multiprocessing.get_context("spawn").Pool(workers, initializer=ignore_sigint)
     try:
@@ -1125,7 +1150,7 @@ def reference_table(references: dict, args: Args) -> str:
                        f"Reference policies (floors and ceilings), scenarios {args.env_version}",
                        ["Scenario", "CAVs", "Policy", "Arrival %", "Collision %", "Team return",
                         f"Discounted team return (gamma {args.gamma})"], rows, csv_rows,
-                       [f"{args.episodes} test episodes, env seeds {train.EVAL_SEED_OFFSET}+i, policy seed i",
+                       [f"{args.episodes} test episodes, {seeds_label(args)}, policy seed i",
                         "team return: sum of the team reward over the episode, skipped all-arrived steps included; "
                         "discounted: R^0 as train.credited_returns computes it"])
 
@@ -1187,7 +1212,7 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
     results = [r for r in of_version(results, args.env_version)
                if r.get("train_channel", "none") == "none" and r.get("eval_channel", "none") == "none"]
     mode = "greedy (argmax)" if args.greedy else "sampled from the policy"
-    common = (f"{args.episodes} test episodes per run, env seeds {train.EVAL_SEED_OFFSET}+i; actions {mode}; mean ± std "
+    common = (f"{args.episodes} test episodes per run, {seeds_label(args)}; actions {mode}; mean ± std "
               "(sample std) over seeds [95% CI: two-stage bootstrap, seeds then test episodes, evaluate.stratified_bootstrap_ci; "
               "with one seed it covers the test episodes' noise only], n = seeds")
     out = []
@@ -1368,7 +1393,7 @@ def runs_table(results: list[dict], args: Args) -> str:
     md = ["## Every evaluated run", "", "| run | lr (schedule) | batch / stream | streams | adv. norm | entropy coeff | value coeff | "
           "gamma | reward | episodes | updates | test arrival % | collision % | entropy | explained variance | "
           f"L / I / R / F / S | training arrival ≥ {ONSET_ARRIVAL:.0f}% from episode | constant twin |", "|" + "---|" * 18] + ["| " + " | ".join(row) + " |" for row in rows]
-    md += ["", f"- {args.episodes} test episodes per run, env seeds {train.EVAL_SEED_OFFSET}+i; the settings are the "
+    md += ["", f"- {args.episodes} test episodes per run, {seeds_label(args)}; the settings are the "
            "run's config.json (train.py's flags), updates its progress.csv",
            f"- training arrival ≥ {ONSET_ARRIVAL:.0f}% from episode: the end of the first block of {LATE_WINDOW:,} training "
            "episodes whose arrival (progress.csv) reaches it (evaluate.arrival_onset); '-': none does",
@@ -1579,7 +1604,7 @@ def paper_comparison(results: list[dict], references: dict, args: Args) -> str:
         ok, text = None, "-"
     md.append("| H = 2 is the best prediction horizon (Fig. 8) | H = 2 has the highest mean success of H = 1..6 | "
               f"{text} | {verdict(ok, len(hs) == len(FIG8_HORIZONS), fewest_seeds(f8.values()))} |")
-    md += ["", "- ours: " + f"{args.episodes} test episodes per run (env seeds {train.EVAL_SEED_OFFSET}+i), mean ± std "
+    md += ["", "- ours: " + f"{args.episodes} test episodes per run ({seeds_label(args)}), mean ± std "
            "(sample std) over seeds, [95% CI] the two-stage bootstrap of evaluate.stratified_bootstrap_ci; the paper: "
            "mean ± std over its three seeds as printed", "- our budget: training episodes of the runs in the cell; the "
            "paper trains 100k (IntNet) to about 200k (baselines) episodes", "- a verdict is provisional while a cell "
@@ -1983,7 +2008,7 @@ def channel_sweep(runs: list[dict], args: Args) -> list[str]:
                 f"{by_p[p]['arrival_rate']:.0f} / {by_p[p]['collision_rate']:.0f}" if p in by_p else "-" for p in losses])
     bytes_notes = sorted({(r["method"], r["payload_bytes"]) for r in rows})
     fleet = {r["run"]: r["fleet_bytes_per_step"] for r in rows if r["channel_loss"] == 0 and r["channel_delay"] == 0}
-    notes = [f"cells: test arrival % / collision % on {args.episodes} test episodes (env seeds {train.EVAL_SEED_OFFSET}+i), "
+    notes = [f"cells: test arrival % / collision % on {args.episodes} test episodes ({seeds_label(args)}), "
              f"actions {'greedy' if args.greedy else 'sampled'}; weights as trained (no retraining); channel model "
              f"{args.channel_model}" + (f" (mean burst {args.channel_burst_length:g} steps)" if args.channel_model == "gilbert" else ""),
              "p = probability that a link's packet is lost at a step; d = age in steps of every delivered message "

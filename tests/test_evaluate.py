@@ -707,3 +707,24 @@ def test_reference_caches_are_keyed_by_the_simulator_that_played_them(tmp_path):
     assert keys[None][0] != keys[None][1]
     assert keys["engine.py"][0] == keys[None][0] and keys["engine.py"][1] != keys[None][1]
     assert keys["rules.py"][0] != keys["engine.py"][0] and keys["rules.py"][1] != keys["engine.py"][1]
+
+
+def test_first_episode_plays_held_out_seeds_cached_apart(runs_dir, evaluated, tmp_path):
+    """--first-episode K plays test episodes K.. (env seeds 10**9 + K + i): the same episodes an evaluation
+    from 0 plays at those indices, never the committed ones, and cached under another name."""
+    import shutil
+
+    copy = tmp_path / "intersection__intnet__0"
+    shutil.copytree(runs_dir / "intersection__intnet__0", copy)
+    run = evaluate.find_runs(str(copy))[0]
+    common = ["--runs", str(copy), "--workers", "1", "--backend", "engine", "--no-references"]
+    from_zero = evaluate.evaluate_run(run, evaluate.parse_args(common + ["--episodes", "3"]))
+    held_out = evaluate.evaluate_run(run, evaluate.parse_args(common + ["--episodes", "2", "--first-episode", "1"]))
+    assert held_out["eval_seeds"] == "1000000001..1000000002" and held_out["episodes"] == 2
+    assert held_out["per_episode"] == from_zero["per_episode"][1:]
+    assert (copy / "eval_sampled_2from1_engine.json").exists() and not (copy / "eval_sampled_2_engine.json").exists()
+    args = evaluate.parse_args(common + ["--episodes", "2", "--first-episode", "1"])
+    assert evaluate.reference_cache("r", "intersection", 4, "rule", args).endswith("__rule_2from1_engine.json")
+    assert "held-out env seeds 1000000001..1000000002" == evaluate.seeds_label(args)
+    with pytest.raises(SystemExit):
+        evaluate.parse_args(common + ["--first-episode", "-1"])

@@ -1,0 +1,205 @@
+"""Who collides with whom: a run's test episodes at the intersection, each collision told apart.
+
+A collision rate says how often a policy crashes, not what it failed to do. At the intersection a
+crash is either two CAVs that did not yield to each other (the coordination that communication is
+meant to buy) or a CAV that ran into one of the human drivers (IDM vehicles with random exits, which
+no CAV can talk to). This script replays the test episodes that evaluate.py scores (the same env
+seeds 10**9 + i, the same sampled actions, on env.py, the reference simulator) and, at the end of
+each episode that ended in a crash, reads highway-env's `crashed` flags of every vehicle:
+
+  CAV-CAV   two or more CAVs crashed and no human driver did
+  CAV-HDV   a CAV and a human driver crashed (with or without a second CAV)
+
+and, for a CAV-CAV crash of exactly two CAVs, how their approach roads meet (CAV k enters on road
+k mod 4: the same road, perpendicular roads or opposite roads) and their planned turns (the
+observation's one-hot, left / straight / right). The same is done for the reference policies
+(every constant action and the privileged rule of rules.py) on the same seeds, as floors.
+
+    python collisions.py --runs results/budget/runs --only 'intersection__intnet*'
+    python collisions.py --runs results/nocomm_500k/runs --episodes 100 --first-episode 1000
+
+Writes <results>/collisions.md and .csv (default results: collisions/ inside the first --runs
+folder, like evaluate.py's default, so the committed results are never overwritten).
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import sys
+from collections import Counter
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+import torch
+
+import env as env_module
+import evaluate
+import train
+
+REFERENCES = ["constant:IDLE", "constant:FASTER", "constant:SLOWER", "rule"]
+"""Reference policies played beside the runs (the floors that crash and the ceiling)."""
+TURNS = ("left", "straight", "right")
+KINDS = ("CAV-CAV", "CAV-HDV")
+
+
+@dataclass
+class Args:
+    runs: str = "runs"
+    """folder holding run folders (or one run folder); comma-separate several"""
+    only: Optional[str] = None
+    """only runs whose folder name matches one of these comma-separated globs (evaluate.py's --only)"""
+    episodes: int = 100
+    """test episodes per run and reference policy"""
+    first_episode: int = 0
+    """index of the first test episode (evaluate.py's --first-episode: 0 = the tables' test seeds)"""
+    greedy: bool = False
+    """argmax actions (default: sampled, as evaluate.py and the tables)"""
+    results: Optional[str] = None
+    """output folder of collisions.md/.csv (default: collisions/ inside the first --runs folder)"""
+
+
+def parse_args(argv=None) -> Args:
+    parser = train.parser_from_dataclass(Args, description=__doc__.split("\n")[0],
+                                         epilog="Test episode i uses env seed 10**9 + i, as in evaluate.py.")
+    args = Args(**vars(parser.parse_args(argv)))
+    if args.episodes <= 0 or args.first_episode < 0:
+        parser.error(f"--episodes must be positive and --first-episode >= 0, got {args.episodes} and {args.first_episode}")
+    for path in args.runs.split(","):
+        if not os.path.isdir(path):
+            parser.error(f"--runs {path}: no such folder")
+    if args.results is None:
+        root = args.runs.split(",")[0]
+        if os.path.exists(os.path.join(root, "config.json")):
+            root = os.path.dirname(os.path.normpath(root)) or "."
+        args.results = os.path.join(root, "collisions")
+    return args
+
+
+def road_relation(i: int, j: int) -> str:
+    """How the approach roads of CAVs i and j meet (CAV k enters on road k mod 4, env.py)."""
+    return {0: "same road", 2: "opposite roads"}.get((i - j) % 4, "perpendicular roads")
+
+
+def classify(core, turns: list[str]) -> dict:
+    """The crash of a finished episode from highway-env's flags: kind, crashed CAVs, and for exactly two
+    crashed CAVs with no human driver involved, how their roads meet and their planned turns."""
+    cavs = list(core.controlled_vehicles)
+    crashed = [k for k, v in enumerate(cavs) if v.crashed]
+    hdvs = [v for v in core.road.vehicles if all(v is not c for c in cavs)]
+    hdv_crashed = sum(bool(v.crashed) for v in hdvs)
+    if not crashed:
+        return {"kind": None}
+    kind = "CAV-HDV" if hdv_crashed else "CAV-CAV"
+    result = {"kind": kind, "cavs": crashed, "pair": None}
+    if kind == "CAV-CAV" and len(crashed) == 2:
+        i, j = crashed
+        result["pair"] = (road_relation(i, j), "+".join(sorted((turns[i], turns[j]))))
+    return result
+
+
+def planned_turns(obs: dict, agents: list[str]) -> list[str]:
+    """Each CAV's planned turn from its first observation (the intersection's one-hot, env.observation_layout)."""
+    layout = env_module.observation_layout("intersection")
+    at = [layout.index(f"turn_{t}") for t in TURNS]
+    return [TURNS[int(np.argmax(obs[a][at]))] for a in agents]
+
+
+def play(env, act_episode, indices) -> list[dict]:
+    """Play the test episodes `indices` with act_episode(env, i) (which resets and plays episode i on env
+    and returns its metrics); -> one record per episode: outcome and crash classification."""
+    from tqdm import tqdm
+
+    records = []
+    for i in tqdm(indices, unit="ep", leave=False, dynamic_ncols=True):
+        env_seed, _ = train.eval_seeds(i)
+        first, _ = env.reset(seed=env_seed)
+        turns = planned_turns(first, list(env.possible_agents))
+        metrics = act_episode(env, i)  # resets env with the same seed: the same episode as `first`
+        crash = classify(env.core, turns)
+        if bool(metrics["collided"]) != (crash["kind"] is not None):
+            raise RuntimeError(f"episode {i}: env.py says collided={metrics['collided']} but the crashed flags say "
+                               f"{crash['kind']}: the classification would not add up to the collision rate")
+        records.append({"episode": i, "arrived_all": bool(metrics["arrived_all"]), "collided": bool(metrics["collided"]),
+                        "steps": int(metrics["steps"]), **crash})
+    return records
+
+
+def summarise(name: str, records: list[dict], n_agents: int) -> dict:
+    n = len(records)
+    kinds = Counter(r["kind"] for r in records if r["kind"])
+    pairs = Counter(r["pair"] for r in records if r.get("pair"))
+    crash_steps = [r["steps"] for r in records if r["collided"]]
+    return {"policy": name, "n_agents": n_agents, "episodes": n,
+            "arrival_rate": 100.0 * sum(r["arrived_all"] for r in records) / n,
+            "collision_rate": 100.0 * sum(r["collided"] for r in records) / n,
+            **{f"{k} %": 100.0 * kinds[k] / n for k in KINDS},
+            "median crash step": float(np.median(crash_steps)) if crash_steps else None,
+            "CAV-CAV pairs": "; ".join(f"{rel}, {turns}: {c}" for (rel, turns), c in pairs.most_common())}
+
+
+def markdown(rows: list[dict], args: Args) -> str:
+    first = train.EVAL_SEED_OFFSET + args.first_episode
+    cols = ["policy", "n_agents", "arrival_rate", "collision_rate", *[f"{k} %" for k in KINDS], "median crash step",
+            "CAV-CAV pairs"]
+    fmt = lambda v: "-" if v is None else (f"{v:.0f}" if isinstance(v, float) else str(v))  # noqa: E731
+    lines = [f"# Who collides with whom (intersection, {args.episodes} test episodes, env seeds {first}..{first + args.episodes - 1}, "
+             f"actions {'greedy' if args.greedy else 'sampled'}, env.py)", "",
+             "| " + " | ".join(c.replace("_rate", " %") for c in cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
+    lines += ["", "- CAV-CAV: two or more CAVs crashed and no human driver did; CAV-HDV: a human driver crashed too. "
+              "The two add up to the collision rate (checked episode by episode).",
+              "- CAV-CAV pairs: crashes of exactly two CAVs, by how their approach roads meet (CAV k enters on road "
+              "k mod 4) and their planned turns.",
+              f"- `python collisions.py --runs {args.runs}" + (f" --only '{args.only}'" if args.only else "")
+              + f" --episodes {args.episodes} --first-episode {args.first_episode}" + (" --greedy" if args.greedy else "") + "`"]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    torch.set_num_threads(1)
+    import policies
+
+    runs = [r for r in evaluate.find_runs(args.runs, args.only) if os.path.exists(r["checkpoint"])]
+    if not runs:
+        print(f"collisions.py: error: no run folders with a checkpoint under {args.runs}"
+              f"{f' matching --only {args.only}' if args.only else ''}", file=sys.stderr)
+        return train.EXIT_BAD_ARGS
+    indices = range(args.first_episode, args.first_episode + args.episodes)
+    rows = []
+    for n in sorted({evaluate.run_key(r)["n_agents"] for r in runs}):
+        env = train.make_env("intersection", n_cavs=n)
+        for name in REFERENCES:
+            def act(e, i, name=name):
+                return evaluate.play_reference_episode(e, policies.make_policy(name, "intersection"), i)["metrics"]
+            rows.append(summarise(name, play(env, act, indices), n))
+        env.close()
+    for run in runs:
+        method, spec, cfg, state, _ = evaluate.load_run(run)
+        if spec["scenario"] != "intersection" or spec.get("observation_variant", "paper") != "paper":
+            print(f"collisions.py: skipping {run['name']}: the intersection with the paper's observation only", file=sys.stderr)
+            continue
+        env, model = evaluate.build_env_and_model(method, spec, cfg, state)
+
+        def act(e, i):
+            return evaluate.run_episode(e, model, *train.eval_seeds(i), greedy=args.greedy)["metrics"]
+        label = os.path.relpath(run["dir"])  # the folder: runs of different folders may share a name
+        rows.append(summarise(label, play(env, act, indices), evaluate.run_key(run)["n_agents"]))
+        env.close()
+        print(rows[-1], file=sys.stderr)
+    os.makedirs(args.results, exist_ok=True)
+    with open(os.path.join(args.results, "collisions.csv"), "w", newline="") as fh:
+        writer = csv.DictWriter(fh, list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+    text = markdown(rows, args)
+    with open(os.path.join(args.results, "collisions.md"), "w") as fh:
+        fh.write(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,52 @@
+"""collisions.py: each crash of a test episode told apart (CAV-CAV or CAV-HDV) from highway-env's flags."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+import collisions  # noqa: E402
+import evaluate  # noqa: E402
+import policies  # noqa: E402
+import train  # noqa: E402
+
+
+def test_road_relation_follows_the_approach_roads():
+    assert collisions.road_relation(0, 4) == "same road"  # CAV k enters on road k mod 4
+    assert collisions.road_relation(0, 2) == collisions.road_relation(3, 1) == "opposite roads"
+    assert collisions.road_relation(0, 1) == collisions.road_relation(0, 3) == "perpendicular roads"
+
+
+def test_a_cav_driven_into_a_human_driver_is_a_cav_hdv_crash():
+    env = train.make_env("intersection")
+    first, _ = env.reset(seed=3)
+    core = env.core
+    cav = core.controlled_vehicles[0]
+    hdv = next(v for v in core.road.vehicles if all(v is not c for c in core.controlled_vehicles))
+    hdv.position, hdv.heading, hdv.speed = cav.position.copy(), cav.heading, cav.speed  # on top of cav_0
+    env.step({a: 1 for a in env.agents})
+    assert not env.agents and env.episode_metrics["collided"]
+    crash = collisions.classify(core, collisions.planned_turns(first, list(env.possible_agents)))
+    assert crash["kind"] == "CAV-HDV" and crash["cavs"] == [0] and crash["pair"] is None
+
+
+def test_always_faster_crashes_cavs_into_each_other_and_the_kinds_add_up():
+    """Always FASTER at 4 CAVs: its crashes are CAVs that nobody slowed (no human driver in them on
+    these seeds), each a pair on crossing roads, and the kinds add up to the collision rate."""
+    env = train.make_env("intersection")
+
+    def act(e, i):
+        return evaluate.play_reference_episode(e, policies.make_policy("constant:FASTER", "intersection"), i)["metrics"]
+
+    records = collisions.play(env, act, range(6))
+    row = collisions.summarise("constant:FASTER", records, 4)
+    assert row["collision_rate"] > 0 and row["CAV-CAV %"] + row["CAV-HDV %"] == pytest.approx(row["collision_rate"])
+    pairs = [r for r in records if r.get("pair")]
+    assert pairs and all(r["pair"][0] in ("perpendicular roads", "opposite roads") for r in pairs)
+    assert all(len(r["cavs"]) >= 2 for r in records if r["kind"] == "CAV-CAV")
+    turns = collisions.planned_turns(env.reset(seed=train.eval_seeds(0)[0])[0], list(env.possible_agents))
+    assert len(turns) == 4 and set(turns) <= set(collisions.TURNS)
