@@ -56,6 +56,9 @@ class Args:
     """index of the first test episode (evaluate.py's --first-episode: 0 = the tables' test seeds)"""
     greedy: bool = False
     """argmax actions (default: sampled, as evaluate.py and the tables)"""
+    n_hdvs: Optional[int] = None
+    """play the test episodes with this many human drivers instead of the scenario's 2 (Table IV): 0 is the
+    intersection "solely with CAVs" of the paper's Sec. IV; the runs keep the weights they were trained with"""
     results: Optional[str] = None
     """output folder of collisions.md/.csv (default: collisions/ inside the first --runs folder)"""
 
@@ -64,6 +67,8 @@ def parse_args(argv=None) -> Args:
     parser = train.parser_from_dataclass(Args, description=__doc__.split("\n")[0],
                                          epilog="Test episode i uses env seed 10**9 + i, as in evaluate.py.")
     args = Args(**vars(parser.parse_args(argv)))
+    if args.n_hdvs is not None and not 0 <= args.n_hdvs <= 8:
+        parser.error(f"--n-hdvs must be in 0..8 (env.py), got {args.n_hdvs}")
     if args.episodes <= 0 or args.first_episode < 0:
         parser.error(f"--episodes must be positive and --first-episode >= 0, got {args.episodes} and {args.first_episode}")
     for path in args.runs.split(","):
@@ -144,7 +149,8 @@ def markdown(rows: list[dict], args: Args) -> str:
     cols = ["policy", "n_agents", "arrival_rate", "collision_rate", *[f"{k} %" for k in KINDS], "median crash step",
             "CAV-CAV pairs"]
     fmt = lambda v: "-" if v is None else (f"{v:.0f}" if isinstance(v, float) else str(v))  # noqa: E731
-    lines = [f"# Who collides with whom (intersection, {args.episodes} test episodes, env seeds {first}..{first + args.episodes - 1}, "
+    hdvs = "2 human drivers (Table IV)" if args.n_hdvs is None else f"{args.n_hdvs} human drivers (the runs trained with 2)"
+    lines = [f"# Who collides with whom (intersection with {hdvs}, {args.episodes} test episodes, env seeds {first}..{first + args.episodes - 1}, "
              f"actions {'greedy' if args.greedy else 'sampled'}, env.py)", "",
              "| " + " | ".join(c.replace("_rate", " %") for c in cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
@@ -153,7 +159,8 @@ def markdown(rows: list[dict], args: Args) -> str:
               "- CAV-CAV pairs: crashes of exactly two CAVs, by how their approach roads meet (CAV k enters on road "
               "k mod 4) and their planned turns.",
               f"- `python collisions.py --runs {args.runs}" + (f" --only '{args.only}'" if args.only else "")
-              + f" --episodes {args.episodes} --first-episode {args.first_episode}" + (" --greedy" if args.greedy else "") + "`"]
+              + f" --episodes {args.episodes} --first-episode {args.first_episode}" + (" --greedy" if args.greedy else "")
+              + (f" --n-hdvs {args.n_hdvs}" if args.n_hdvs is not None else "") + "`"]
     return "\n".join(lines) + "\n"
 
 
@@ -170,7 +177,7 @@ def main(argv=None) -> int:
     indices = range(args.first_episode, args.first_episode + args.episodes)
     rows = []
     for n in sorted({evaluate.run_key(r)["n_agents"] for r in runs}):
-        env = train.make_env("intersection", n_cavs=n)
+        env = env_module.make_env("intersection", n_cavs=n, n_hdvs=args.n_hdvs)
         for name in REFERENCES:
             def act(e, i, name=name):
                 return evaluate.play_reference_episode(e, policies.make_policy(name, "intersection"), i)["metrics"]
@@ -182,6 +189,10 @@ def main(argv=None) -> int:
             print(f"collisions.py: skipping {run['name']}: the intersection with the paper's observation only", file=sys.stderr)
             continue
         env, model = evaluate.build_env_and_model(method, spec, cfg, state)
+        if args.n_hdvs is not None:
+            env.close()
+            env = env_module.make_env("intersection", n_cavs=spec.get("n_cavs"), version=spec.get("version", "v2"),
+                                      n_hdvs=args.n_hdvs)
 
         def act(e, i):
             return evaluate.run_episode(e, model, *train.eval_seeds(i), greedy=args.greedy)["metrics"]

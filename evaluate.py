@@ -327,7 +327,7 @@ def training_settings(run: dict, trained_episodes: Optional[int] = None) -> dict
 def run_key(run: dict) -> dict:
     """The settings that place a run in a table cell."""
     a, n = run["config"]["args"], run["config"]["n_agents"]
-    return {"scenario": a["scenario"], "method": a["method"], "seed": a["seed"], "n_agents": n,
+    return {"scenario": train.scenario_label(a["scenario"], a.get("n_hdvs")), "method": a["method"], "seed": a["seed"], "n_agents": n,
             "horizon": a["horizon"], "scheduler": not a["no_scheduler"], "env_version": a.get("env_version", "v1"),
             "train_channel": train.trained_channel(a),
             # a price on links (--comm-cost, or a density target --comm-target): a paper cell only without either
@@ -377,10 +377,16 @@ def check_one_learner_per_cell(runs: list[dict], allow: bool = False) -> None:
                              f"them run by run (runs.csv).")
 
 
+def scenario_title(scenario: str) -> str:
+    """A scenario's name in the tables; a run's --n-hdvs variant (intersection-hdv0) as its scenario's, marked."""
+    base, n_hdvs = train.parse_scenario_label(scenario)
+    return SCENARIO_LABEL[base] if n_hdvs is None else f"{SCENARIO_LABEL[base]}, {n_hdvs} HDVs (variant)"
+
+
 def default_n(scenario: str) -> int:
     import env
 
-    return env.SCENARIOS[scenario]["n_cavs"]
+    return env.SCENARIOS[train.parse_scenario_label(scenario)[0]]["n_cavs"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -560,7 +566,7 @@ def build_env_and_model(method: str, env_spec: dict, cfg_dict: dict, state_dict:
 
     env = train.make_env(env_spec["scenario"], n_cavs=env_spec.get("n_cavs"), render_mode=env_spec.get("render_mode"),
                    version=env_spec.get("version", "v2"), backend=env_spec.get("backend", "highway-env"),
-                   observation_variant=env_spec.get("observation_variant", "paper"))
+                   observation_variant=env_spec.get("observation_variant", "paper"), n_hdvs=env_spec.get("n_hdvs"))
     agent = env.possible_agents[0]
     model = train.build_model(method, env.observation_space(agent).shape[0], env.action_space(agent).n, intnet.IntNetConfig(**cfg_dict))
     if state_dict is not None:
@@ -688,7 +694,7 @@ def critic_values_of(run: dict, episodes: list[dict]) -> None:
     critic.load_state_dict(ckpt["critic"])
     import env
 
-    max_steps = env.SCENARIOS[run_key(run)["scenario"]]["max_steps"]
+    max_steps = env.SCENARIOS[run["config"]["args"]["scenario"]]["max_steps"]
     with torch.no_grad():
         for e in episodes:  # one episode as a rollout of one stream (learner.critic_values reads obs, active, ends)
             T = e["active"].shape[0]
@@ -787,8 +793,9 @@ def reference_episode(task: tuple) -> dict:
     scenario, n, version, name, i, backend = task
     key = (scenario, n, version, backend)
     if key not in _reference_envs:
-        _reference_envs[key] = train.make_env(scenario, n_cavs=n, version=version, backend=backend)
-    return play_reference_episode(_reference_envs[key], policies.make_policy(name, scenario), i)
+        base, n_hdvs = train.parse_scenario_label(scenario)  # e.g. intersection-hdv0: a run's --n-hdvs variant
+        _reference_envs[key] = train.make_env(base, n_cavs=n, version=version, backend=backend, n_hdvs=n_hdvs)
+    return play_reference_episode(_reference_envs[key], policies.make_policy(name, train.parse_scenario_label(scenario)[0]), i)
 
 
 def source_fingerprint(backend: str = "highway-env", folder: Optional[str] = None) -> str:
@@ -1142,7 +1149,7 @@ def reference_table(references: dict, args: Args) -> str:
     for (sc, n), refs in sorted(references.items()):
         for name in reference_names({0: refs}):
             r = refs[name]
-            rows.append([SCENARIO_LABEL[sc], str(n), REFERENCE_LABEL[name], f"{r['arrival_rate']:.0f}",
+            rows.append([scenario_title(sc), str(n), REFERENCE_LABEL[name], f"{r['arrival_rate']:.0f}",
                          f"{r['collision_rate']:.0f}", f"{r['team_return']:.2f}", f"{r['discounted_team_return']:.2f}"])
             csv_rows.append({"scenario": sc, "n_cavs": n, "policy": name, **{k: r[k] for k in (
                 "arrival_rate", "collision_rate", "team_return", "discounted_team_return", *train.ACTION_SHARE_FIELDS)}})
@@ -1175,7 +1182,7 @@ def table1_runs(runs: list[dict], references: dict, args: Args, common: str) -> 
         learned = sorted(select(runs, scenario=sc), key=lambda r: (METHOD_ORDER.index(r["method"]), r["seed"]))
         for r in learned:
             beats = beats_floor([r], floor[1] if floor else None)
-            rows.append([SCENARIO_LABEL[sc], METHOD_LABEL[r["method"]], str(r["seed"]), f"{r['trained_episodes']:,}",
+            rows.append([scenario_title(sc), METHOD_LABEL[r["method"]], str(r["seed"]), f"{r['trained_episodes']:,}",
                          f"{r['arrival_rate']:.0f}" + (" †" if beats is False else ""),
                          number(r.get("late_train_arrival"), 0), f"{r['collision_rate']:.0f}",
                          number(r.get("discounted_team_return"), 2), number(r.get("entropy"), 2),
@@ -1185,7 +1192,7 @@ def table1_runs(runs: list[dict], references: dict, args: Args, common: str) -> 
         for ref_name in [floor[0], "rule"] if floor else []:
             ref = refs.get(ref_name)
             if ref is not None:
-                rows.append([SCENARIO_LABEL[sc], REFERENCE_LABEL[ref_name], "-", "-", f"{ref['arrival_rate']:.0f}", "-",
+                rows.append([scenario_title(sc), REFERENCE_LABEL[ref_name], "-", "-", f"{ref['arrival_rate']:.0f}", "-",
                              f"{ref['collision_rate']:.0f}", number(ref.get("discounted_team_return"), 2), "-", "-",
                              shares(ref)])
                 csv_rows.append({"scenario": sc, "policy": ref_name, "seed": None, "trained_episodes": None,
@@ -1255,7 +1262,7 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
         refs3 = [references.get((sc, default_n(sc)), {}).get(name) for sc in PAPER_SCENARIOS]
         row.append("-" if None in refs3 else f"{np.mean([r['arrival_rate'] for r in refs3]):.1f}")
         rows.append(row)
-    floors = ", ".join(f"{SCENARIO_LABEL[sc]}: {f[0]} {f[1]:.1f}%" for sc in SCENARIO_LABEL
+    floors = ", ".join(f"{scenario_title(sc)}: {f[0]} {f[1]:.1f}%" for sc in SCENARIO_LABEL
                        if (f := best_constant(references.get((sc, default_n(sc)), {}))))
     out.append(write_table(os.path.join(args.results, "table1_arrival"), f"Table I: test arrival rate (%), scenarios {args.env_version}",
                            ["Method"] + list(SCENARIO_LABEL.values()) + ["Mean of the paper's 3"], rows, csv_rows,
@@ -1487,13 +1494,13 @@ def paper_comparison(results: list[dict], references: dict, args: Args) -> str:
     for sc in PAPER_SCENARIOS:
         for m in METHOD_ORDER:
             ours, paper = cells[(m, sc)], PAPER_TABLE1[m][sc]
-            md.append(f"| {SCENARIO_LABEL[sc]} | {METHOD_LABEL[m]} | {ours['text']} | {ours['budget']} | "
+            md.append(f"| {scenario_title(sc)} | {METHOD_LABEL[m]} | {ours['text']} | {ours['budget']} | "
                       f"{paper} | {difference(ours, paper)} |")
             add_csv("I", f"{m}/{sc}", "arrival_rate", ours, paper)
         refs = references.get((sc, default_n(sc)), {})
         floor = best_constant(refs)
         for name in ([floor[0]] if floor else []) + (["rule"] if "rule" in refs else []):
-            md.append(f"| {SCENARIO_LABEL[sc]} | {REFERENCE_LABEL[name]} | {refs[name]['arrival_rate']:.1f} | - | - | - |")
+            md.append(f"| {scenario_title(sc)} | {REFERENCE_LABEL[name]} | {refs[name]['arrival_rate']:.1f} | - | - | - |")
     md.append("")
 
     # Table II
@@ -1544,7 +1551,7 @@ def paper_comparison(results: list[dict], references: dict, args: Args) -> str:
         ok = ok and ours["mean"] > best["mean"]
         known = not any(math.isnan(x) for x in (ours["low"], ours["high"], best["low"], best["high"]))
         overlap = known and not (ours["low"] > best["high"] or ours["high"] < best["low"])
-        lines.append(f"{SCENARIO_LABEL[sc]}: IntNet {ours['mean']:.1f} vs {METHOD_LABEL[rival]} {best['mean']:.1f}"
+        lines.append(f"{scenario_title(sc)}: IntNet {ours['mean']:.1f} vs {METHOD_LABEL[rival]} {best['mean']:.1f}"
                      + (" (CIs overlap)" if overlap else ""))
 
     def fewest_seeds(group):  # over the cells that have runs (a missing cell is reported as such)
@@ -1690,7 +1697,7 @@ def plot_learning_curves(runs: list[dict], args: Args, references: Optional[dict
                 ax.fill_between(grid, np.clip(mean - std, *bounds), np.clip(mean + std, *bounds), alpha=0.25)
             if ax.lines:  # floors and ceiling only beside learned curves
                 draw_references(ax, (references or {}).get((sc, default_n(sc)), {}), metric)
-            ax.set_title(SCENARIO_LABEL[sc])
+            ax.set_title(scenario_title(sc))
             ax.set_xlabel("training episodes")
             ax.set_ylabel(ylabel)
             ax.grid(alpha=0.3)
@@ -2152,7 +2159,7 @@ def evaluate_main(args: Args) -> int:
         cells = sorted({(run_key(r)["scenario"], run_key(r)["n_agents"]) for r in runs
                         if run_key(r)["env_version"] == args.env_version})
         wanted = [(sc, n, name) for sc, n in cells for name in policies.policy_names()
-                  if name != "rule" or sc in policies.rule_policies()]
+                  if name != "rule" or train.parse_scenario_label(sc)[0] in policies.rule_policies()]
         references = evaluate_references(wanted, args)
     written = plot_learning_curves(version_runs, args, references)
     if not args.plots_only:

@@ -123,8 +123,12 @@ class Args:
     must brake (docs/coordination.md); run name suffix -o<observation>"""
     n_agents: Optional[int] = None
     """number of CAVs (default: the scenario's, Table IV; Table II uses 2..10 in the intersection)"""
+    n_hdvs: Optional[int] = None
+    """number of human drivers (default: the scenario's, Table IV). 0 at the intersection is the paper's Sec. IV
+    reading ("solely with CAVs"), which Table IV's 2 HDVs contradict (docs/differences.md): a documented
+    variant, run name suffix -hdv<N>, scored apart from the paper's cells (evaluate.py: scenario intersection-hdv<N>)"""
     out: str = "runs"
-    """parent folder of the run folder <out>/<scenario>__<method>[-n<N>][-H<h>][-nosched][-r<reward>][-o<observation>][-tablev][-lrlinear][-ppo][-gae<L>][-central][-cc<LAMBDA>]__<seed>/ (suffixes only
+    """parent folder of the run folder <out>/<scenario>__<method>[-n<N>][-hdv<N>][-H<h>][-nosched][-r<reward>][-o<observation>][-tablev][-lrlinear][-ppo][-gae<L>][-central][-cc<LAMBDA>]__<seed>/ (suffixes only
     for non-default settings)"""
     resume: Optional[str] = None
     """run folder (or its checkpoint.pt) to continue exactly; --episodes may raise the budget"""
@@ -301,6 +305,8 @@ def parse_args(argv=None) -> tuple[Args, set]:
         problems.append(f"--learner-threads must be >= 0 (0 = one per core), got {args.learner_threads}")
     if args.n_agents is not None and args.n_agents < 1:
         problems.append(f"--n-agents must be a positive integer, got {args.n_agents}")
+    if args.n_hdvs is not None and not 0 <= args.n_hdvs <= 8:
+        problems.append(f"--n-hdvs must be an integer in 0..8 (env.py), got {args.n_hdvs}")
     if not args.lr > 0:
         problems.append(f"--lr must be positive, got {args.lr}")
     if args.observation != "paper" and args.backend != "engine":
@@ -376,19 +382,42 @@ def env_kwargs(args: Args) -> dict:
     spec = dict(scenario=args.scenario, n_cavs=args.n_agents, version=args.env_version)
     if args.observation != "paper":  # only then: runs saved before the field existed keep the same spec
         spec["observation_variant"] = args.observation
+    if args.n_hdvs is not None:  # likewise
+        spec["n_hdvs"] = args.n_hdvs
     return spec
 
 
+def scenario_label(scenario: str, n_hdvs: Optional[int]) -> str:
+    """The name a run's scenario is scored under: the scenario itself, or '<scenario>-hdv<N>' when the run
+    was trained with another human-driver count than Table IV's (--n-hdvs), so that its cells, floors and
+    reference policies are its own."""
+    import env as env_module
+
+    if n_hdvs is None or n_hdvs == env_module.SCENARIOS[scenario]["n_hdvs"]:
+        return scenario
+    return f"{scenario}-hdv{n_hdvs}"
+
+
+def parse_scenario_label(label: str) -> tuple[str, Optional[int]]:
+    """scenario_label's inverse: 'intersection-hdv0' -> ('intersection', 0); 'merge' -> ('merge', None)."""
+    base, sep, count = label.rpartition("-hdv")
+    if sep and count.isdigit():
+        return base, int(count)
+    return label, None
+
+
 def make_env(scenario: str, n_cavs=None, render_mode=None, version="v2", backend="highway-env",
-             observation_variant="paper"):
+             observation_variant="paper", n_hdvs=None):
     """One env with env.py's PettingZoo interface: env.py itself (highway-env, the reference), or
-    engine.EngineParallelEnv (the same episodes on the compiled engine; no rendering)."""
+    engine.EngineParallelEnv (the same episodes on the compiled engine; no rendering). n_hdvs: None = the
+    scenario's human-driver count (Table IV)."""
     if backend == "engine":
         import engine
 
         if render_mode is not None:
             raise ValueError("rendering needs the highway-env backend (env.py)")
-        return engine.EngineParallelEnv(scenario, n_cavs=n_cavs, version=version, observation_variant=observation_variant)
+        return engine.EngineParallelEnv(scenario, n_cavs=n_cavs, version=version, observation_variant=observation_variant,
+                                        n_hdvs=n_hdvs)
     if backend != "highway-env":
         raise ValueError(f"unknown backend {backend!r}; valid: {list(BACKENDS)}")
     if observation_variant != "paper":
@@ -396,7 +425,7 @@ def make_env(scenario: str, n_cavs=None, render_mode=None, version="v2", backend
                          f"(env.py keeps the paper's observation)")
     import env as env_module
 
-    return env_module.make_env(scenario, n_cavs=n_cavs, render_mode=render_mode, version=version)
+    return env_module.make_env(scenario, n_cavs=n_cavs, render_mode=render_mode, version=version, n_hdvs=n_hdvs)
 
 
 TABLE_V_SETTINGS = dict(lr=1e-4, batch_size=200, advantage_norm=False, entropy_coeff=0.0)
@@ -775,6 +804,8 @@ def default_run_name(args: Args, default_n_cavs: int) -> str:
     variant = ""
     if args.n_agents is not None and args.n_agents != default_n_cavs:
         variant += f"-n{args.n_agents}"
+    if scenario_label(args.scenario, args.n_hdvs) != args.scenario:
+        variant += f"-hdv{args.n_hdvs}"
     if args.horizon != 2:
         variant += f"-H{args.horizon}"
     if args.no_scheduler:
@@ -1008,7 +1039,7 @@ def open_run(args: Args, explicit: frozenset) -> tuple[Args, Optional[dict], Opt
         raise RunError(f"--init-from {args.init_from}: no checkpoint.pt there (give a run folder or its checkpoint)")
     # Build one env first: a CAV count the scenario does not support fails here, before any work.
     probe = make_env(args.scenario, n_cavs=args.n_agents, version=args.env_version, observation_variant=args.observation,
-                     backend="highway-env" if args.observation == "paper" else "engine")  # deviations: engine only
+                     backend="highway-env" if args.observation == "paper" else "engine", n_hdvs=args.n_hdvs)  # deviations: engine only
     agent0 = probe.possible_agents[0]
     dims = dict(obs_dim=int(probe.observation_space(agent0).shape[0]), n_actions=int(probe.action_space(agent0).n),
                 n_agents=len(probe.possible_agents))

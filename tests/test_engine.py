@@ -85,11 +85,11 @@ def test_long_episodes_match_env(scenario):
 
 @pytest.mark.parametrize("scenario, overrides", [
     ("intersection", dict(version="v1")), ("merge", dict(version="v1")),
-    ("highway", dict(lidar_frame="world")), ("intersection", dict(n_cavs=8)),
+    ("highway", dict(lidar_frame="world")), ("intersection", dict(n_cavs=8)), ("intersection", dict(n_hdvs=0)),
 ])
 def test_variants_match_env(scenario, overrides):
     """make_env's overrides mean the same in the engine: v1 rewards and geometry, the world-frame
-    LiDAR, more CAVs."""
+    LiDAR, more CAVs, no human drivers (train.py --n-hdvs 0)."""
     _, divergences, _ = play(scenario, range(3), "random", **overrides)
     assert divergences == [], divergences
 

@@ -479,3 +479,27 @@ def test_an_observation_deviation_is_named_and_evaluated_on_its_own_observation(
     env, model = evaluate.build_env_and_model("nocomm", spec, dataclasses.asdict(intnet.IntNetConfig()))
     obs, _ = env.reset(seed=0)
     assert obs["cav_0"].shape == (136,) and model.encoder.embed.in_features == 136
+
+
+def test_n_hdvs_variant_trains_and_is_scored_apart(tmp_path):
+    """--n-hdvs 0: the run's envs hold no human driver, its folder is named -hdv0, and evaluate.py scores it
+    under its own scenario label, whose reference policies play the same variant."""
+    import engine
+    import evaluate
+
+    args, _ = train.parse_args(["--scenario", "intersection", "--method", "nocomm", "--n-hdvs", "0", "--out", str(tmp_path)])
+    assert train.default_run_name(args, 4) == "intersection__nocomm-hdv0__0"
+    envs = train.make_envs(args, n_envs=2)
+    assert envs.n_hdvs == 0 and envs.n_slots == 4  # 4 CAVs and nothing else on the road
+    assert train.scenario_label("intersection", 2) == "intersection"  # Table IV's count: the paper's cell
+    assert train.parse_scenario_label("intersection-hdv0") == ("intersection", 0)
+    assert train.parse_scenario_label("highway-far") == ("highway-far", None)
+    run = {"config": {"args": dataclasses.asdict(args), "n_agents": 4}}
+    assert evaluate.run_key(run)["scenario"] == "intersection-hdv0"
+    evaluate._reference_envs.clear()
+    evaluate.reference_episode(("intersection-hdv0", 4, "v2", "constant:SLOWER", 0, "highway-env"))
+    core = evaluate._reference_envs[("intersection-hdv0", 4, "v2", "highway-env")].core
+    assert len(core.road.vehicles) == len(core.controlled_vehicles) == 4
+    assert isinstance(envs, engine.BatchedScenario)
+    with pytest.raises(SystemExit):
+        train.parse_args(["--n-hdvs", "9"])
