@@ -18,7 +18,7 @@ observation's one-hot, left / straight / right). The same is done for the refere
     python collisions.py --runs results/budget/runs --only 'intersection__intnet*'
     python collisions.py --runs results/nocomm_500k/runs --episodes 100 --first-episode 1000
 
-Writes <results>/collisions.md and .csv (default results: collisions/ inside the first --runs
+Writes <results>/collisions.md and .csv (collisions_hdv<N>.* with --n-hdvs; default results: collisions/ inside the first --runs
 folder, like evaluate.py's default, so the committed results are never overwritten).
 """
 
@@ -201,12 +201,13 @@ def main(argv=None) -> int:
         env.close()
         print(rows[-1], file=sys.stderr)
     os.makedirs(args.results, exist_ok=True)
-    with open(os.path.join(args.results, "collisions.csv"), "w", newline="") as fh:
+    stem = "collisions" + ("" if args.n_hdvs is None else f"_hdv{args.n_hdvs}")
+    with open(os.path.join(args.results, stem + ".csv"), "w", newline="") as fh:
         writer = csv.DictWriter(fh, list(rows[0]))
         writer.writeheader()
         writer.writerows(rows)
     text = markdown(rows, args)
-    with open(os.path.join(args.results, "collisions.md"), "w") as fh:
+    with open(os.path.join(args.results, stem + ".md"), "w") as fh:
         fh.write(text)
     print(text)
     return 0
