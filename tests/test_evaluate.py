@@ -715,7 +715,7 @@ def test_first_episode_plays_held_out_seeds_cached_apart(runs_dir, evaluated, tm
     import shutil
 
     copy = tmp_path / "intersection__intnet__0"
-    shutil.copytree(runs_dir / "intersection__intnet__0", copy)
+    shutil.copytree(runs_dir / "intersection__intnet__0", copy, ignore=shutil.ignore_patterns("eval_*.json"))
     run = evaluate.find_runs(str(copy))[0]
     common = ["--runs", str(copy), "--workers", "1", "--backend", "engine", "--no-references"]
     from_zero = evaluate.evaluate_run(run, evaluate.parse_args(common + ["--episodes", "3"]))
