@@ -11,8 +11,8 @@ each episode that ended in a crash, reads highway-env's `crashed` flags of every
   CAV-HDV   a CAV and a human driver crashed (with or without a second CAV)
 
 and, for a CAV-CAV crash of exactly two CAVs, how their approach roads meet (CAV k enters on road
-k mod 4: the same road, perpendicular roads or opposite roads) and their planned turns (the
-observation's one-hot, left / straight / right). The same is done for the reference policies
+k mod 4: the same road, perpendicular roads or opposite roads) and their planned turns (left /
+straight / right), both read from the finished episode's own entry and exit roads. The same is done for the reference policies
 (every constant action and the privileged rule of rules.py) on the same seeds, as floors.
 
     python collisions.py --runs results/budget/runs --only 'intersection__intnet*'
@@ -40,7 +40,7 @@ import train
 
 REFERENCES = ["constant:IDLE", "constant:FASTER", "constant:SLOWER", "rule"]
 """Reference policies played beside the runs (the floors that crash and the ceiling)."""
-TURNS = ("left", "straight", "right")
+TURNS = tuple(env_module.IntersectionScenario.TURNS.values())  # left, straight, right (exit offset 1, 2, 3)
 KINDS = ("CAV-CAV", "CAV-HDV")
 
 
@@ -74,20 +74,22 @@ def parse_args(argv=None) -> Args:
     for path in args.runs.split(","):
         if not os.path.isdir(path):
             parser.error(f"--runs {path}: no such folder")
-    if args.results is None:
-        root = args.runs.split(",")[0]
-        if os.path.exists(os.path.join(root, "config.json")):
-            root = os.path.dirname(os.path.normpath(root)) or "."
-        args.results = os.path.join(root, "collisions")
+    if args.results is None:  # beside evaluate.py's default results/ folder, inside the first --runs folder
+        args.results = os.path.join(os.path.dirname(evaluate.default_results(args.runs)), "collisions")
     return args
 
 
-def road_relation(i: int, j: int) -> str:
-    """How the approach roads of CAVs i and j meet (CAV k enters on road k mod 4, env.py)."""
-    return {0: "same road", 2: "opposite roads"}.get((i - j) % 4, "perpendicular roads")
+def road_relation(road_i: int, road_j: int) -> str:
+    """How two approach roads (0..3, env.py's IntersectionScenario.entry) meet."""
+    return {0: "same road", 2: "opposite roads"}.get((road_i - road_j) % 4, "perpendicular roads")
 
 
-def classify(core, turns: list[str]) -> dict:
+def planned_turns(core) -> list[str]:
+    """Each CAV's planned turn, from the episode's entry and exit roads (env.py's IntersectionScenario)."""
+    return [core.TURNS[(exit_ - entry) % 4] for entry, exit_ in zip(core.entry, core.exit)]
+
+
+def classify(core) -> dict:
     """The crash of a finished episode from highway-env's flags: kind, crashed CAVs, and for exactly two
     crashed CAVs with no human driver involved, how their roads meet and their planned turns."""
     cavs = list(core.controlled_vehicles)
@@ -100,15 +102,9 @@ def classify(core, turns: list[str]) -> dict:
     result = {"kind": kind, "cavs": crashed, "pair": None}
     if kind == "CAV-CAV" and len(crashed) == 2:
         i, j = crashed
-        result["pair"] = (road_relation(i, j), "+".join(sorted((turns[i], turns[j]))))
+        turns = planned_turns(core)
+        result["pair"] = (road_relation(core.entry[i], core.entry[j]), "+".join(sorted((turns[i], turns[j]))))
     return result
-
-
-def planned_turns(obs: dict, agents: list[str]) -> list[str]:
-    """Each CAV's planned turn from its first observation (the intersection's one-hot, env.observation_layout)."""
-    layout = env_module.observation_layout("intersection")
-    at = [layout.index(f"turn_{t}") for t in TURNS]
-    return [TURNS[int(np.argmax(obs[a][at]))] for a in agents]
 
 
 def play(env, act_episode, indices) -> list[dict]:
@@ -118,11 +114,8 @@ def play(env, act_episode, indices) -> list[dict]:
 
     records = []
     for i in tqdm(indices, unit="ep", leave=False, dynamic_ncols=True):
-        env_seed, _ = train.eval_seeds(i)
-        first, _ = env.reset(seed=env_seed)
-        turns = planned_turns(first, list(env.possible_agents))
-        metrics = act_episode(env, i)  # resets env with the same seed: the same episode as `first`
-        crash = classify(env.core, turns)
+        metrics = act_episode(env, i)
+        crash = classify(env.core)  # the finished episode's state is still in env.core
         if bool(metrics["collided"]) != (crash["kind"] is not None):
             raise RuntimeError(f"episode {i}: env.py says collided={metrics['collided']} but the crashed flags say "
                                f"{crash['kind']}: the classification would not add up to the collision rate")
@@ -188,11 +181,9 @@ def main(argv=None) -> int:
         if spec["scenario"] != "intersection" or spec.get("observation_variant", "paper") != "paper":
             print(f"collisions.py: skipping {run['name']}: the intersection with the paper's observation only", file=sys.stderr)
             continue
+        if args.n_hdvs is not None:  # the run's weights on an intersection with another human-driver count
+            spec = {**spec, "n_hdvs": args.n_hdvs}
         env, model = evaluate.build_env_and_model(method, spec, cfg, state)
-        if args.n_hdvs is not None:
-            env.close()
-            env = env_module.make_env("intersection", n_cavs=spec.get("n_cavs"), version=spec.get("version", "v2"),
-                                      n_hdvs=args.n_hdvs)
 
         def act(e, i):
             return evaluate.run_episode(e, model, *train.eval_seeds(i), greedy=args.greedy)["metrics"]

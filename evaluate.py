@@ -792,10 +792,10 @@ def reference_episode(task: tuple) -> dict:
 
     scenario, n, version, name, i, backend = task
     key = (scenario, n, version, backend)
+    base, n_hdvs = train.parse_scenario_label(scenario)  # e.g. intersection-hdv0: a run's --n-hdvs variant
     if key not in _reference_envs:
-        base, n_hdvs = train.parse_scenario_label(scenario)  # e.g. intersection-hdv0: a run's --n-hdvs variant
         _reference_envs[key] = train.make_env(base, n_cavs=n, version=version, backend=backend, n_hdvs=n_hdvs)
-    return play_reference_episode(_reference_envs[key], policies.make_policy(name, train.parse_scenario_label(scenario)[0]), i)
+    return play_reference_episode(_reference_envs[key], policies.make_policy(name, base), i)
 
 
 def source_fingerprint(backend: str = "highway-env", folder: Optional[str] = None) -> str:

@@ -30,7 +30,7 @@ def test_a_cav_driven_into_a_human_driver_is_a_cav_hdv_crash():
     hdv.position, hdv.heading, hdv.speed = cav.position.copy(), cav.heading, cav.speed  # on top of cav_0
     env.step({a: 1 for a in env.agents})
     assert not env.agents and env.episode_metrics["collided"]
-    crash = collisions.classify(core, collisions.planned_turns(first, list(env.possible_agents)))
+    crash = collisions.classify(core)
     assert crash["kind"] == "CAV-HDV" and crash["cavs"] == [0] and crash["pair"] is None
 
 
@@ -48,5 +48,6 @@ def test_always_faster_crashes_cavs_into_each_other_and_the_kinds_add_up():
     pairs = [r for r in records if r.get("pair")]
     assert pairs and all(r["pair"][0] in ("perpendicular roads", "opposite roads") for r in pairs)
     assert all(len(r["cavs"]) >= 2 for r in records if r["kind"] == "CAV-CAV")
-    turns = collisions.planned_turns(env.reset(seed=train.eval_seeds(0)[0])[0], list(env.possible_agents))
+    env.reset(seed=train.eval_seeds(0)[0])
+    turns = collisions.planned_turns(env.core)
     assert len(turns) == 4 and set(turns) <= set(collisions.TURNS)
