@@ -13,7 +13,9 @@ each episode that ended in a crash, reads highway-env's `crashed` flags of every
 and, for a CAV-CAV crash of exactly two CAVs, how their approach roads meet (CAV k enters on road
 k mod 4: the same road, perpendicular roads or opposite roads) and their planned turns (left /
 straight / right), both read from the finished episode's own entry and exit roads. The same is done for the reference policies
-(every constant action and the privileged rule of rules.py) on the same seeds, as floors.
+(every constant action and the privileged rule of rules.py) on the same seeds, as floors, and for one
+diagnostic rule, `RuleHDVTurnsUnknown`: the rule without the human drivers' planned exits, which no CAV
+can read (how much of the rule's clean record is knowing where a human driver will turn?).
 
     python collisions.py --runs results/budget/runs --only 'intersection__intnet*'
     python collisions.py --runs results/nocomm_500k/runs --episodes 100 --first-episode 1000
@@ -36,10 +38,12 @@ import torch
 
 import env as env_module
 import evaluate
+import rules
 import train
 
-REFERENCES = ["constant:IDLE", "constant:FASTER", "constant:SLOWER", "rule"]
-"""Reference policies played beside the runs (the floors that crash and the ceiling)."""
+REFERENCES = ["constant:IDLE", "constant:FASTER", "constant:SLOWER", "rule", "rule-hdv-turns-unknown"]
+"""Reference policies played beside the runs (the floors that crash, the ceiling, and the ceiling without the
+human drivers' turns)."""
 TURNS = tuple(env_module.IntersectionScenario.TURNS.values())  # left, straight, right (exit offset 1, 2, 3)
 KINDS = ("CAV-CAV", "CAV-HDV")
 
@@ -77,6 +81,57 @@ def parse_args(argv=None) -> Args:
     if args.results is None:  # beside evaluate.py's default results/ folder, inside the first --runs folder
         args.results = os.path.join(os.path.dirname(evaluate.default_results(args.runs)), "collisions")
     return args
+
+
+class RuleHDVTurnsUnknown(rules.IntersectionRule):
+    """rules.IntersectionRule without the human drivers' planned exits (a diagnostic, in no table). It still
+    reads every vehicle's position and speed and the CAVs' routes, but a human driver on its approach may
+    take any exit other than its entry, so the rule keeps clear of all three routes (each with the rule's
+    HDV_MODES speed predictions); once the driver has turned, only the routes it is still on count."""
+
+    name = "rule-hdv-turns-unknown"
+    OFF_ROUTE = 1.5  # [m] a vehicle further than this from a route's polyline is no longer on that route
+
+    def reset(self, env, seed: int) -> None:
+        super().reset(env, seed)
+        network, cavs = env.core.road.network, set(map(id, env.core.controlled_vehicles))
+        self.exits = {}  # id(human driver) -> one route polyline per exit it may take
+        for v in env.core.road.vehicles:
+            if id(v) not in cavs:
+                approach = v.route[0]  # ("o<k>", "ir<k>", 0): the approach road k
+                k = approach[1][2:]
+                self.exits[id(v)] = [rules._RoutePolyline(network, [approach, (f"ir{k}", f"il{x}", None),
+                                                                    (f"il{x}", f"o{x}", None)])
+                                     for x in range(4) if str(x) != k]
+
+    def possible_routes(self, h) -> list:
+        """The routes human driver h may still be driving: those within OFF_ROUTE of where it is (all three on
+        its approach, the one it took once it has turned), or the nearest one if a turn swings it wide."""
+        routes = self.exits[id(h)]
+        off = [float(np.linalg.norm(r.pose(np.array(r.project(h.position)))[0] - h.position)) for r in routes]
+        return [r for r, d in zip(routes, off) if d < self.OFF_ROUTE] or [routes[int(np.argmin(off))]]
+
+    def _hdv_reservations(self, steps_left: int) -> list:
+        """The rule's reservations with each human driver on each of its possible routes: the rule's own
+        method, called once per route index j with the j-th possible route of every human driver that has one."""
+        known = self.routes
+        candidates = {hid: self.possible_routes(h) for h in self.core.road.vehicles if (hid := id(h)) in self.exits}
+        out = []
+        try:
+            for j in range(max(map(len, candidates.values()), default=0)):
+                self.routes = {k: r for k, r in known.items() if k not in candidates}  # the CAVs' own routes
+                self.routes.update({hid: c[j] for hid, c in candidates.items() if j < len(c)})
+                out += super()._hdv_reservations(steps_left)
+        finally:
+            self.routes = known
+        return out
+
+
+def reference_policy(name: str):
+    """A policy of REFERENCES: policies.make_policy's, or the diagnostic rule of this file."""
+    import policies
+
+    return RuleHDVTurnsUnknown() if name == RuleHDVTurnsUnknown.name else policies.make_policy(name, "intersection")
 
 
 def road_relation(road_i: int, road_j: int) -> str:
@@ -160,8 +215,6 @@ def markdown(rows: list[dict], args: Args) -> str:
 def main(argv=None) -> int:
     args = parse_args(argv)
     torch.set_num_threads(1)
-    import policies
-
     runs = [r for r in evaluate.find_runs(args.runs, args.only) if os.path.exists(r["checkpoint"])]
     if not runs:
         print(f"collisions.py: error: no run folders with a checkpoint under {args.runs}"
@@ -173,7 +226,7 @@ def main(argv=None) -> int:
         env = env_module.make_env("intersection", n_cavs=n, n_hdvs=args.n_hdvs)
         for name in REFERENCES:
             def act(e, i, name=name):
-                return evaluate.play_reference_episode(e, policies.make_policy(name, "intersection"), i)["metrics"]
+                return evaluate.play_reference_episode(e, reference_policy(name), i)["metrics"]
             rows.append(summarise(name, play(env, act, indices), n))
         env.close()
     for run in runs:

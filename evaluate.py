@@ -319,6 +319,7 @@ def training_settings(run: dict, trained_episodes: Optional[int] = None) -> dict
     args = train.saved_args(run["config"]["args"])
     progress = read_progress(run)
     return {**{k: getattr(args, k) for k in TRAINING_FIELDS},
+            "entropy_schedule": args.entropy_schedule,  # (in runs.md's entropy column, not a runs.csv column)
             "updates": int(progress["update"][-1]) if progress is not None else None,
             "late_train_arrival": late_training_arrival(progress, up_to=trained_episodes),
             "arrival_onset": arrival_onset(progress, up_to=trained_episodes)}
@@ -346,7 +347,7 @@ def price_target(a: dict):
 
 def check_one_learner_per_cell(runs: list[dict], allow: bool = False) -> None:
     """Refuse a set of runs in which one table cell (scenario, method, CAVs, H, scheduler, env version,
-    training channel) would average runs trained with different learner settings (TRAINING_FIELDS,
+    training channel) would average runs trained with different learner settings (TRAINING_FIELDS, the entropy schedule,
     the optimizer, --table-v, --init-from and --observation, e.g. a -lrlinear run beside constant-lr ones): run_key does not
     separate them, so the cell's mean would silently mix two experiments. Each setting belongs in
     its own --runs folder (one folder per learner setting), or is picked out with --only. allow
@@ -356,7 +357,7 @@ def check_one_learner_per_cell(runs: list[dict], allow: bool = False) -> None:
         key = run_key(run)
         cell = tuple((k, v) for k, v in key.items() if k != "seed")
         a = train.saved_args(run["config"]["args"])
-        learner = tuple((f, getattr(a, f)) for f in TRAINING_FIELDS + ("optimizer", "table_v"))
+        learner = tuple((f, getattr(a, f)) for f in TRAINING_FIELDS + ("entropy_schedule", "optimizer", "table_v"))
         learner += (("init_from", a.init_from is not None),)  # a curriculum's stage (--init-from) vs a random init
         learner += (("observation", a.observation),)  # an observation deviation vs the paper's
         cells.setdefault(cell, {}).setdefault(learner, []).append(run["name"])
@@ -1390,7 +1391,7 @@ def runs_table(results: list[dict], args: Args) -> str:
 
     rows = [[r["run"], value(r, "lr", "g") + ("" if r.get("lr_schedule", "constant") == "constant" else f" {r['lr_schedule']}"),
              value(r, "batch_size", "d"), value(r, "streams", "d"),
-             {True: "yes", False: "no"}.get(r.get("advantage_norm"), "-"), value(r, "entropy_coeff", "g"),
+             {True: "yes", False: "no"}.get(r.get("advantage_norm"), "-"), value(r, "entropy_coeff", "g") + ("" if r.get("entropy_schedule", "constant") == "constant" else f" {r['entropy_schedule']}"),
              value(r, "value_coeff", "g"), value(r, "gamma", "g"), r.get("reward") or "-",
              value(r, "trained_episodes", ","), value(r, "updates", ","), value(r, "arrival_rate", ".0f"),
              value(r, "collision_rate", ".0f"), value(r, "entropy", ".2f"), value(r, "explained_variance", ".2f"),

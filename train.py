@@ -159,6 +159,11 @@ class Args:
     IC3Net/MAGIC; --no-advantage-norm or --table-v = Eq. (7) as written)"""
     entropy_coeff: float = 0.05
     """entropy bonus weight (the paper names none; IC3Net/MAGIC default to 0, as --table-v)"""
+    entropy_schedule: str = "constant"
+    """constant | linear: the entropy bonus weight falls linearly from --entropy-coeff at episode 0 to 0 at
+    --episodes (set before each update from the episodes trained so far, logged as entropy_coeff in
+    progress.csv), so that exploration early on does not keep the last policies random. Not in the paper;
+    run name suffix -ent<schedule>; a --resume cannot change such a run's budget"""
     reward: str = "method"
     """reward each agent is trained on: method (its paper's: the team reward for IntNet, CommNet and No-Comm,
     the agent's own for IC3Net and MAGIC) | team | individual (a diagnostic, not in the paper; run name
@@ -278,7 +283,7 @@ def build_parser() -> argparse.ArgumentParser:
         description=__doc__.split("\n")[0],
         epilog=f"Training episode k uses the env seed drawn from SeedSequence([seed, k]) (env seeds "
         f"< 10**9); evaluate.py uses env seeds >= {EVAL_SEED_OFFSET}, so the two never overlap.",
-        choices={"scenario": SCENARIO_NAMES, "method": tuple(METHODS), "horizon": tuple(HORIZONS), "optimizer": OPTIMIZERS, "reward": REWARDS, "lr_schedule": LR_SCHEDULES,
+        choices={"scenario": SCENARIO_NAMES, "method": tuple(METHODS), "horizon": tuple(HORIZONS), "optimizer": OPTIMIZERS, "reward": REWARDS, "lr_schedule": LR_SCHEDULES, "entropy_schedule": LR_SCHEDULES,
                  "env_version": ENV_VERSIONS, "observation": OBSERVATIONS, "channel_model": CHANNEL_MODELS, "backend": BACKENDS,
                  "algo": ALGOS, "critic": CRITICS},
     )
@@ -790,6 +795,15 @@ def scheduled_lr(args: Args, episodes_done: int, anchor: Optional[list] = None) 
     return args.lr
 
 
+def scheduled_entropy_coeff(args: Args, episodes_done: int) -> float:
+    """The entropy bonus weight of the update that starts after `episodes_done` training episodes
+    (--entropy-schedule): --entropy-coeff, or with linear --entropy-coeff x (1 - episodes_done / --episodes),
+    never below 0."""
+    if args.entropy_schedule == "linear":
+        return args.entropy_coeff * max(0.0, 1.0 - episodes_done / args.episodes)
+    return args.entropy_coeff
+
+
 def make_optimizer(model, args: Args, critic=None):
     params = trained_parameters(model, critic)
     if args.optimizer == "rmsprop":
@@ -818,6 +832,8 @@ def default_run_name(args: Args, default_n_cavs: int) -> str:
         variant += "-tablev"
     if args.lr_schedule != "constant":
         variant += f"-lr{args.lr_schedule}"
+    if args.entropy_schedule != "constant":
+        variant += f"-ent{args.entropy_schedule}"
     if args.init_from is not None:
         variant += "-init"
     if args.algo != "a2c":
@@ -890,7 +906,7 @@ def load_checkpoint(path: str) -> dict:
 
 
 CSV_FIELDS = ["update", "episodes", "env_steps", "wall_s", "arrival_rate", "collision_rate", "team_return",
-              "episode_len", "loss", "ac_loss", "obs_loss", "entropy", "explained_variance", *ACTION_SHARE_FIELDS, "grad_norm", "lr", "graph_density",
+              "episode_len", "loss", "ac_loss", "obs_loss", "entropy", "explained_variance", *ACTION_SHARE_FIELDS, "grad_norm", "lr", "entropy_coeff", "graph_density",
               "graph_density_step_mean", "links_outside_range", "clip_fraction", "comm_price", "comm_lambda", "collect_s", "learn_s",
               "episodes_per_s", "env_steps_per_s"]
 
@@ -1013,6 +1029,10 @@ def resolve_resume(args: Args, explicit: set) -> tuple[Args, dict]:
         raise ValueError(f"{args.resume} finished its {saved.lr_schedule} lr schedule at {saved.episodes} episodes "
                          f"(lr 0); extending it to {args.episodes} would train at lr 0: start a new run with "
                          f"--episodes {args.episodes} instead")
+    if "episodes" in explicit and saved.entropy_schedule != "constant" and args.episodes != saved.episodes:
+        raise ValueError(f"{args.resume} was trained with a {saved.entropy_schedule} entropy schedule that ends at its "
+                         f"budget of {saved.episodes} episodes; a new budget would bend the schedule mid-run: start a "
+                         f"new run with --episodes {args.episodes} instead")
     if "episodes" in explicit:
         saved.episodes = args.episodes
     saved.compile, saved.eager = args.compile, args.eager  # how this process runs, not a property of the run
@@ -1279,9 +1299,11 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
             for group in optimizer.param_groups:
                 group["lr"] = lr
             price = progress["comm_lambda"]  # the price on links this update pays: --comm-cost, or dual ascent's
-            update_args = args if args.comm_target is None else dataclasses.replace(args, comm_cost=price)
+            update_args = dataclasses.replace(args, entropy_coeff=scheduled_entropy_coeff(args, progress["episodes"]),
+                                              **({} if args.comm_target is None else {"comm_cost": price}))
             losses, grad_norm = update_rule(model, critic, optimizer, rollout, reward_type, update_args,
                                             progress["updates"] + 1, max_steps)
+            losses["entropy_coeff"] = update_args.entropy_coeff  # logged: --entropy-schedule's weight of this update
             if "comm_price" in losses:
                 losses["comm_lambda"] = price
                 if args.comm_target is not None:  # dual ascent on "density <= RHO", for the next update

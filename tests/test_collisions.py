@@ -51,3 +51,28 @@ def test_always_faster_crashes_cavs_into_each_other_and_the_kinds_add_up():
     env.reset(seed=train.eval_seeds(0)[0])
     turns = collisions.planned_turns(env.core)
     assert len(turns) == 4 and set(turns) <= set(collisions.TURNS)
+
+
+def test_the_rule_without_the_human_drivers_turns_reserves_every_exit_they_may_take():
+    """RuleHDVTurnsUnknown: a human driver on its approach may take any of the 3 exits other than its entry,
+    so each is reserved (3 routes x the rule's HDV modes, against the rule's 1 x modes), the routes ending at
+    3 different exits, one of them the driver's real one, all passing where the driver is; the CAVs keep
+    their own routes; and it still drives the first test seed home."""
+    env = train.make_env("intersection")
+    env.reset(seed=train.eval_seeds(0)[0])
+    known, blind = policies.make_policy("rule", "intersection"), collisions.reference_policy("rule-hdv-turns-unknown")
+    known.reset(env, 0)
+    blind.reset(env, 0)
+    hdvs = [v for v in env.core.road.vehicles if all(v is not c for c in env.core.controlled_vehicles)]
+    assert len(hdvs) == 2
+    for h in hdvs:
+        routes = blind.possible_routes(h)
+        ends = {tuple(np.round(r.xy[-1], 1)) for r in routes}
+        assert len(routes) == 3 and len(ends) == 3 and tuple(np.round(known.routes[id(h)].xy[-1], 1)) in ends
+        assert all(np.linalg.norm(r.pose(np.array(r.project(h.position)))[0] - h.position) < 1.5 for r in routes)
+    steps, modes = int(env.core.config["max_steps"]), len(known.HDV_MODES)
+    assert len(known._hdv_reservations(steps)) == 2 * modes
+    assert len(blind._hdv_reservations(steps)) == 2 * 3 * modes
+    assert blind.routes.keys() == known.routes.keys()  # restored after the reservations
+    metrics = evaluate.play_reference_episode(env, blind, 0)["metrics"]
+    assert metrics["arrived_all"] and not metrics["collided"]

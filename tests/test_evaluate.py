@@ -561,6 +561,9 @@ def test_a_table_cell_refuses_runs_of_different_learner_settings(tmp_path, capsy
     evaluate.check_one_learner_per_cell(found, allow=True)   # --mixed-learners: named, not refused
     assert "mixes runs trained with different learner settings" in capsys.readouterr().err
     evaluate.check_one_learner_per_cell([r for r in found if "lrlinear" not in r["name"]])  # one setting per cell: fine
+    fake_run_folder(runs, "merge__nocomm-entlinear__2", scenario="merge", method="nocomm", seed=2, entropy_schedule="linear")
+    with pytest.raises(SystemExit, match=r"merge__nocomm-entlinear__2 \(entropy_schedule=linear\)"):
+        evaluate.check_one_learner_per_cell([r for r in evaluate.find_runs(str(runs)) if "lrlinear" not in r["name"]])
 
 
 def test_a_partial_table1_already_refutes_merge_hardest_when_merge_beats_a_measured_scenario(tmp_path):

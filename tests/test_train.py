@@ -417,6 +417,28 @@ def test_linear_lr_schedule_falls_to_zero_at_the_budget(tmp_path):
     assert all(float(r["lr"]) == 1e-3 for r in read_rows(tmp_path / "intersection__nocomm__0"))
 
 
+def test_linear_entropy_schedule_weighs_each_updates_loss(tmp_path):
+    """--entropy-schedule linear: each update's loss is ac_loss - c x entropy with c = --entropy-coeff x
+    (1 - episodes so far / --episodes), logged per update; the run is named for it, and its budget cannot be
+    changed on --resume (the schedule would bend mid-run)."""
+    args, _ = train.parse_args(["--entropy-schedule", "linear", "--entropy-coeff", "0.04", "--episodes", "100"])
+    assert train.default_run_name(args, 4) == "highway__intnet-entlinear__0"
+    assert [train.scheduled_entropy_coeff(args, e) for e in (0, 25, 100, 130)] == pytest.approx([0.04, 0.03, 0.0, 0.0])
+    assert train.scheduled_entropy_coeff(train.parse_args(["--entropy-coeff", "0.04"])[0], 99) == 0.04
+    result = run_train(*TINY, "--method", "nocomm", "--entropy-schedule", "linear", "--episodes", "12", "--out", str(tmp_path))
+    assert result.returncode == 0, result.stderr
+    run = tmp_path / "intersection__nocomm-entlinear__0"
+    rows = read_rows(run)
+    done = [0] + [int(r["episodes"]) for r in rows[:-1]]
+    coeffs = [float(r["entropy_coeff"]) for r in rows]
+    assert len(rows) > 2 and coeffs == pytest.approx([0.05 * (1 - d / 12) for d in done])
+    # No-Comm has no Eq. (6) term and no price: the logged loss is Eq. (7)'s minus this update's entropy bonus
+    assert [float(r["loss"]) for r in rows] == pytest.approx(
+        [float(r["ac_loss"]) - c * float(r["entropy"]) for r, c in zip(rows, coeffs)], rel=1e-4, abs=1e-6)
+    refused = run_train("--resume", str(run), "--episodes", "24")
+    assert refused.returncode == 2 and "linear entropy schedule" in refused.stderr
+
+
 def test_linear_lr_schedule_goes_on_falling_when_a_resume_changes_the_budget(tmp_path):
     """A run stopped at d of a 24-episode budget and resumed to 48 continues from its lr, 1e-3 (1 - d/24),
     down to 0 at 48: no jump back up; a run that finished its schedule is not extended at lr 0."""
