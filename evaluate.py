@@ -302,14 +302,27 @@ def arrival_onset(progress: Optional[dict], threshold: float = ONSET_ARRIVAL, wi
     progress.csv. Runs of one budget that start late have fewer episodes left to learn in."""
     if progress is None:
         return None
+    episodes = progress["episodes"]
+    last = episodes[episodes <= (episodes[-1] if up_to is None else up_to)][-1]
+    arrival, played = block_means(progress, "arrival_rate", window, up_to)
+    first = np.flatnonzero((played > 0) & (arrival >= threshold))
+    # the end of that block: window x its number, or the run's last episode for a run that ends inside it
+    return int(min((first[0] + 1) * window, last)) if first.size else None
+
+
+def block_means(progress: dict, metric: str, window: int, up_to: Optional[int] = None) -> tuple:
+    """A per-update metric of progress.csv averaged over blocks of `window` training episodes ((0, window],
+    (window, 2 window], ...), each update weighted by its episodes, up to `up_to` (default: the last row)
+    -> (means, episodes per block); a block with no episode has mean nan. The training arrival / collision
+    "by block" of docs/coordination.md: `python -c "import evaluate as e; print(e.block_means(e.read_progress(
+    {'dir': 'RUN'}), 'arrival_rate', 50000)[0].round())"`."""
     episodes, per_update = progress["episodes"], episodes_per_update(progress)
     rows = episodes <= (episodes[-1] if up_to is None else up_to)
     block = ((episodes[rows] - 1) // window).astype(int)  # an update ending at episode e is in block ceil(e / window) - 1
-    arrived = np.bincount(block, weights=progress["arrival_rate"][rows] * per_update[rows])
+    total = np.bincount(block, weights=progress[metric][rows] * per_update[rows])
     played = np.bincount(block, weights=per_update[rows])
-    first = np.flatnonzero((played > 0) & (arrived >= threshold * played))
-    # the end of that block: window x its number, or the run's last episode for a run that ends inside it
-    return int(min((first[0] + 1) * window, episodes[rows][-1])) if first.size else None
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return total / played, played
 
 
 def training_settings(run: dict, trained_episodes: Optional[int] = None) -> dict:
