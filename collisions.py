@@ -46,6 +46,7 @@ REFERENCES = ["constant:IDLE", "constant:FASTER", "constant:SLOWER", "rule", "ru
 human drivers' turns)."""
 TURNS = tuple(env_module.IntersectionScenario.TURNS.values())  # left, straight, right (exit offset 1, 2, 3)
 KINDS = ("CAV-CAV", "CAV-HDV")
+TABLE_IV_HDVS = env_module.SCENARIOS["intersection"]["n_hdvs"]  # human drivers at the intersection (Table IV: 2)
 
 
 @dataclass
@@ -175,16 +176,33 @@ def play(env, act_episode, indices) -> list[dict]:
             raise RuntimeError(f"episode {i}: env.py says collided={metrics['collided']} but the crashed flags say "
                                f"{crash['kind']}: the classification would not add up to the collision rate")
         records.append({"episode": i, "arrived_all": bool(metrics["arrived_all"]), "collided": bool(metrics["collided"]),
-                        "steps": int(metrics["steps"]), **crash})
+                        "steps": int(metrics["steps"]), "n_hdvs": int(env.core.config["n_hdvs"]), **crash})
     return records
+
+
+def played_hdvs(spec: dict, override: Optional[int]) -> int:
+    """The human drivers a run's test episodes are played with: --n-hdvs where given, else the count the
+    run trained with (its spec's n_hdvs; None = Table IV's)."""
+    if override is not None:
+        return override
+    return TABLE_IV_HDVS if spec.get("n_hdvs") is None else int(spec["n_hdvs"])
+
+
+def reference_settings(run_settings: list[tuple]) -> list[tuple]:
+    """The (CAVs, human drivers) pairs the reference policies are played at: one per pair the runs are
+    played at, so every run sits beside floors and rules on its own road."""
+    return sorted(set(run_settings))
 
 
 def summarise(name: str, records: list[dict], n_agents: int) -> dict:
     n = len(records)
+    n_hdvs = {r["n_hdvs"] for r in records}  # read from the env that played them
+    if len(n_hdvs) != 1:
+        raise RuntimeError(f"{name}: episodes played with different human-driver counts {sorted(n_hdvs)}")
     kinds = Counter(r["kind"] for r in records if r["kind"])
     pairs = Counter(r["pair"] for r in records if r.get("pair"))
     crash_steps = [r["steps"] for r in records if r["collided"]]
-    return {"policy": name, "n_agents": n_agents, "episodes": n,
+    return {"policy": name, "n_agents": n_agents, "n_hdvs": n_hdvs.pop(), "episodes": n,
             "arrival_rate": 100.0 * sum(r["arrived_all"] for r in records) / n,
             "collision_rate": 100.0 * sum(r["collided"] for r in records) / n,
             **{f"{k} %": 100.0 * kinds[k] / n for k in KINDS},
@@ -194,15 +212,18 @@ def summarise(name: str, records: list[dict], n_agents: int) -> dict:
 
 def markdown(rows: list[dict], args: Args) -> str:
     first = train.EVAL_SEED_OFFSET + args.first_episode
-    cols = ["policy", "n_agents", "arrival_rate", "collision_rate", *[f"{k} %" for k in KINDS], "median crash step",
+    cols = ["policy", "n_agents", "n_hdvs", "arrival_rate", "collision_rate", *[f"{k} %" for k in KINDS], "median crash step",
             "CAV-CAV pairs"]
     fmt = lambda v: "-" if v is None else (f"{v:.0f}" if isinstance(v, float) else str(v))  # noqa: E731
-    hdvs = "2 human drivers (Table IV)" if args.n_hdvs is None else f"{args.n_hdvs} human drivers (the runs trained with 2)"
+    hdvs = ("the human drivers each run trained with (n_hdvs; Table IV: 2)" if args.n_hdvs is None
+            else f"{args.n_hdvs} human drivers, whatever the runs trained with")
     lines = [f"# Who collides with whom (intersection with {hdvs}, {args.episodes} test episodes, env seeds {first}..{first + args.episodes - 1}, "
              f"actions {'greedy' if args.greedy else 'sampled'}, env.py)", "",
              "| " + " | ".join(c.replace("_rate", " %") for c in cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
-    lines += ["", "- CAV-CAV: two or more CAVs crashed and no human driver did; CAV-HDV: a human driver crashed too. "
+    lines += ["", "- n_hdvs: the human drivers on the road; each run's reference rows (the constants and the rules) are "
+              "played with the run's CAVs and human drivers, on the same seeds.",
+              "- CAV-CAV: two or more CAVs crashed and no human driver did; CAV-HDV: a human driver crashed too. "
               "The two add up to the collision rate (checked episode by episode).",
               "- CAV-CAV pairs: crashes of exactly two CAVs, by how their approach roads meet (CAV k enters on road "
               "k mod 4) and their planned turns.",
@@ -221,21 +242,24 @@ def main(argv=None) -> int:
               f"{f' matching --only {args.only}' if args.only else ''}", file=sys.stderr)
         return train.EXIT_BAD_ARGS
     indices = range(args.first_episode, args.first_episode + args.episodes)
-    rows = []
-    for n in sorted({evaluate.run_key(r)["n_agents"] for r in runs}):
-        env = env_module.make_env("intersection", n_cavs=n, n_hdvs=args.n_hdvs)
-        for name in REFERENCES:
-            def act(e, i, name=name):
-                return evaluate.play_reference_episode(e, reference_policy(name), i)["metrics"]
-            rows.append(summarise(name, play(env, act, indices), n))
-        env.close()
+    loaded = []
     for run in runs:
         method, spec, cfg, state, _ = evaluate.load_run(run)
         if spec["scenario"] != "intersection" or spec.get("observation_variant", "paper") != "paper":
             print(f"collisions.py: skipping {run['name']}: the intersection with the paper's observation only", file=sys.stderr)
             continue
-        if args.n_hdvs is not None:  # the run's weights on an intersection with another human-driver count
-            spec = {**spec, "n_hdvs": args.n_hdvs}
+        spec = {**spec, "n_hdvs": played_hdvs(spec, args.n_hdvs)}  # --n-hdvs: the weights on another road
+        loaded.append((run, method, spec, cfg, state))
+    rows = []
+    for n, hdvs in reference_settings([(evaluate.run_key(run)["n_agents"], spec["n_hdvs"])
+                                       for run, _, spec, _, _ in loaded]):
+        env = env_module.make_env("intersection", n_cavs=n, n_hdvs=hdvs)
+        for name in REFERENCES:
+            def act(e, i, name=name):
+                return evaluate.play_reference_episode(e, reference_policy(name), i)["metrics"]
+            rows.append(summarise(name, play(env, act, indices), n))
+        env.close()
+    for run, method, spec, cfg, state in loaded:
         env, model = evaluate.build_env_and_model(method, spec, cfg, state)
 
         def act(e, i):

@@ -76,3 +76,21 @@ def test_the_rule_without_the_human_drivers_turns_reserves_every_exit_they_may_t
     assert blind.routes.keys() == known.routes.keys()  # restored after the reservations
     metrics = evaluate.play_reference_episode(env, blind, 0)["metrics"]
     assert metrics["arrived_all"] and not metrics["collided"]
+
+
+def test_a_run_trained_without_human_drivers_is_scored_beside_references_without_them(tmp_path):
+    """collisions.py without --n-hdvs plays each run, and the floors and rules beside it, with the human drivers
+    the run trained with: a `--n-hdvs 0` run's reference rows have none on the road, and so does the run."""
+    import subprocess
+    runs = tmp_path / "runs"
+    result = subprocess.run([sys.executable, "train.py", "--scenario", "intersection", "--method", "nocomm", "--n-hdvs", "0",
+                             "--batch-size", "10", "--episodes", "2", "--no-tensorboard", "--out", str(runs)],
+                            cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert collisions.main(["--runs", str(runs), "--episodes", "2", "--results", str(tmp_path / "out")]) == 0
+    with open(tmp_path / "out" / "collisions.csv") as fh:
+        rows = list(__import__("csv").DictReader(fh))
+    assert {r["policy"] for r in rows} >= set(collisions.REFERENCES) and len(rows) == len(collisions.REFERENCES) + 1
+    assert all(r["n_hdvs"] == "0" and r["CAV-HDV %"] == "0.0" for r in rows)
+    assert collisions.played_hdvs({"n_hdvs": None}, None) == collisions.TABLE_IV_HDVS == 2
+    assert collisions.played_hdvs({"n_hdvs": 0}, 3) == 3  # --n-hdvs overrides what the run trained with
