@@ -188,12 +188,6 @@ def played_hdvs(spec: dict, override: Optional[int]) -> int:
     return TABLE_IV_HDVS if spec.get("n_hdvs") is None else int(spec["n_hdvs"])
 
 
-def reference_settings(run_settings: list[tuple]) -> list[tuple]:
-    """The (CAVs, human drivers) pairs the reference policies are played at: one per pair the runs are
-    played at, so every run sits beside floors and rules on its own road."""
-    return sorted(set(run_settings))
-
-
 def summarise(name: str, records: list[dict], n_agents: int) -> dict:
     n = len(records)
     n_hdvs = {r["n_hdvs"] for r in records}  # read from the env that played them
@@ -251,8 +245,8 @@ def main(argv=None) -> int:
         spec = {**spec, "n_hdvs": played_hdvs(spec, args.n_hdvs)}  # --n-hdvs: the weights on another road
         loaded.append((run, method, spec, cfg, state))
     rows = []
-    for n, hdvs in reference_settings([(evaluate.run_key(run)["n_agents"], spec["n_hdvs"])
-                                       for run, _, spec, _, _ in loaded]):
+    # the references at every (CAVs, human drivers) pair a run is played at: each run beside floors and rules on its own road
+    for n, hdvs in sorted({(evaluate.run_key(run)["n_agents"], spec["n_hdvs"]) for run, _, spec, _, _ in loaded}):
         env = env_module.make_env("intersection", n_cavs=n, n_hdvs=hdvs)
         for name in REFERENCES:
             def act(e, i, name=name):

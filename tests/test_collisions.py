@@ -1,5 +1,7 @@
 """collisions.py: each crash of a test episode told apart (CAV-CAV or CAV-HDV) from highway-env's flags."""
 
+import csv
+import subprocess
 import sys
 from pathlib import Path
 
@@ -81,7 +83,6 @@ def test_the_rule_without_the_human_drivers_turns_reserves_every_exit_they_may_t
 def test_a_run_trained_without_human_drivers_is_scored_beside_references_without_them(tmp_path):
     """collisions.py without --n-hdvs plays each run, and the floors and rules beside it, with the human drivers
     the run trained with: a `--n-hdvs 0` run's reference rows have none on the road, and so does the run."""
-    import subprocess
     runs = tmp_path / "runs"
     result = subprocess.run([sys.executable, "train.py", "--scenario", "intersection", "--method", "nocomm", "--n-hdvs", "0",
                              "--batch-size", "10", "--episodes", "2", "--no-tensorboard", "--out", str(runs)],
@@ -89,7 +90,7 @@ def test_a_run_trained_without_human_drivers_is_scored_beside_references_without
     assert result.returncode == 0, result.stderr
     assert collisions.main(["--runs", str(runs), "--episodes", "2", "--results", str(tmp_path / "out")]) == 0
     with open(tmp_path / "out" / "collisions.csv") as fh:
-        rows = list(__import__("csv").DictReader(fh))
+        rows = list(csv.DictReader(fh))
     assert {r["policy"] for r in rows} >= set(collisions.REFERENCES) and len(rows) == len(collisions.REFERENCES) + 1
     assert all(r["n_hdvs"] == "0" and r["CAV-HDV %"] == "0.0" for r in rows)
     assert collisions.played_hdvs({"n_hdvs": None}, None) == collisions.TABLE_IV_HDVS == 2
