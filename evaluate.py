@@ -1028,6 +1028,21 @@ ANY = object()
 """select(..., comm_cost=ANY): runs at every price on links."""
 
 
+def table2_scenario(results: list[dict]) -> str:
+    """The intersection that Table II and Fig. 6b are drawn on: Table IV's ("intersection") whenever any IntNet or
+    IC3Net run was trained on it; otherwise the one --n-hdvs variant the runs were trained on (e.g. a folder of
+    curriculum runs without the human drivers, "intersection-hdv0"), so that its table is not empty. Two variants
+    and no "intersection" run: an error, since one table cannot hold two scenarios."""
+    labels = {r["scenario"] for r in results if r["method"] in ("intnet", "ic3net")
+              and train.parse_scenario_label(r["scenario"])[0] == "intersection"}
+    if "intersection" in labels or not labels:
+        return "intersection"
+    if len(labels) > 1:
+        raise SystemExit(f"evaluate.py: Table II would mix intersection variants {sorted(labels)}: put each variant's "
+                         f"runs in its own --results folder (evaluate.py --runs ... --only ...)")
+    return labels.pop()
+
+
 def select(results: list[dict], comm_cost=0.0, comm_target=None, **want) -> list[dict]:
     """The results whose settings equal `want`. Runs trained with a price on links are not the paper's: by
     default only unpriced runs (comm_cost 0, no comm_target) are selected; comm_cost=LAMBDA picks one fixed
@@ -1292,11 +1307,12 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
 
     # Table II: collision % of IntNet and IC3Net vs CAV count (intersection, H = 2, scheduler on).
     rows, csv_rows, missing, used = [], [], [], []
-    ref_names = reference_names({k: v for k, v in references.items() if k[0] == "intersection"})
+    t2_scenario = table2_scenario(results)
+    ref_names = reference_names({k: v for k, v in references.items() if k[0] == t2_scenario})
     for n in TABLE2_CAVS:
         row = [str(n)]
         for method in ("intnet", "ic3net"):
-            runs = select(results, scenario="intersection", method=method, n_agents=n, horizon=2, scheduler=True)
+            runs = select(results, scenario=t2_scenario, method=method, n_agents=n, horizon=2, scheduler=True)
             used += runs
             for metric in ("collision_rate", "arrival_rate"):  # a policy that stops never collides: arrival beside it
                 stat = stat_row({"n_cavs": n, "method": method}, runs, metric)
@@ -1305,18 +1321,23 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
             if not runs:
                 missing.append(f"{method}/n={n}")
         for name in ref_names:
-            ref = references.get(("intersection", n), {}).get(name)
+            ref = references.get((t2_scenario, n), {}).get(name)
             row.append("-" if ref is None else f"{ref['collision_rate']:.0f} ({ref['arrival_rate']:.0f})")
             if ref is not None:
                 csv_rows.append(stat_row({"n_cavs": n, "method": name}, [ref], "collision_rate"))
                 csv_rows.append(stat_row({"n_cavs": n, "method": name}, [ref], "arrival_rate"))
         rows.append(row)
     out.append(write_table(os.path.join(args.results, "table2_scalability"),
-                           f"Table II: test collision rate (%) vs agent count (intersection, {args.env_version}), "
+                           f"Table II: test collision rate (%) vs agent count ({scenario_title(t2_scenario)}, "
+                           f"{args.env_version}), "
                            "with the arrival rate beside it",
                            ["Agent Count", "IntNet collision", "IntNet arrival", "IC3Net collision", "IC3Net arrival"]
                            + [REFERENCE_LABEL.get(n, n) for n in ref_names], rows, csv_rows,
                            [common, budget_note(used), "missing runs: " + (", ".join(missing) or "none"),
+                            "runs on another intersection, not in this table (runs.md lists them): " + (", ".join(sorted(
+                                {r["scenario"] for r in results if r["method"] in ("intnet", "ic3net") and r["scenario"]
+                                 != t2_scenario and train.parse_scenario_label(r["scenario"])[0] == "intersection"}))
+                                or "none"),
                             "arrival: % of test episodes in which every CAV arrived (the paper's Table II prints collision "
                             "only; a policy that brakes and times out has few collisions and no arrivals)",
                             REFERENCE_NOTE + "; their cells read collision % (arrival %)"]))
@@ -1802,9 +1823,10 @@ def plot_bars(results: list[dict], args: Args, references: Optional[dict] = None
     import matplotlib.pyplot as plt
 
     written = []
+    t2_scenario = table2_scenario(results)
     fig, ax = plt.subplots(figsize=(5.5, 4.8))
     for method in ("intnet", "ic3net"):
-        stats = [aggregate([r["collision_rate"] for r in select(results, scenario="intersection", method=method,
+        stats = [aggregate([r["collision_rate"] for r in select(results, scenario=t2_scenario, method=method,
                                                                  n_agents=n, horizon=2, scheduler=True)]) for n in TABLE2_CAVS]
         xs = [n for n, s in zip(TABLE2_CAVS, stats) if s[2]]
         if xs:
@@ -1813,7 +1835,7 @@ def plot_bars(results: list[dict], args: Args, references: Optional[dict] = None
             ax.errorbar(xs, mean, yerr=std, marker="o", capsize=3, label=METHOD_LABEL[method])
     floors, floor_names, rules = [], set(), []  # per CAV count its own floor (best constant by arrival) and ceiling
     for n in TABLE2_CAVS:
-        refs = references.get(("intersection", n), {})
+        refs = references.get((t2_scenario, n), {})
         floor = best_constant(refs)
         if floor:
             floors.append((n, refs[floor[0]]["collision_rate"]))
@@ -1827,7 +1849,7 @@ def plot_bars(results: list[dict], args: Args, references: Optional[dict] = None
                 ax.plot(*zip(*points), color="0.35", lw=1.0, ls=style, label=label)
     ax.set_xlabel("number of CAVs")
     ax.set_ylabel("test collision rate (%)")
-    ax.set_title("Fig. 6b: collision rate vs agent count (intersection)")
+    ax.set_title(f"Fig. 6b: collision rate vs agent count ({scenario_title(t2_scenario).lower()})")
     ax.grid(alpha=0.3)
     if ax.lines:  # below the axes: inside, it hid the rule's line at 5-10 CAVs
         ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2)

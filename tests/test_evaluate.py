@@ -731,3 +731,24 @@ def test_first_episode_plays_held_out_seeds_cached_apart(runs_dir, evaluated, tm
     assert "held-out env seeds 1000000001..1000000002" == evaluate.seeds_label(args)
     with pytest.raises(SystemExit):
         evaluate.parse_args(common + ["--first-episode", "-1"])
+
+
+def test_table2_is_drawn_on_the_runs_intersection_variant_when_no_table_iv_run_exists(tmp_path):
+    """A folder of runs trained without the human drivers (scenario intersection-hdv0) gets a Table II of its own
+    runs and references, titled with its variant; beside a Table IV run the table stays on Table IV's intersection
+    and names the variant it leaves out; two variants and no Table IV run cannot share one table."""
+    results = [fake_result("intersection-hdv0", "intnet", s, a, n_agents=6) for s, a in ((0, 70.0), (1, 50.0))]
+    results += [fake_result("intersection-hdv0", "ic3net", 0, 20.0, n_agents=6)]
+    refs = {("intersection-hdv0", 6): {"rule": fake_reference("rule", 99.0, "intersection-hdv0")}}
+    evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)), refs)
+    table2 = (tmp_path / "table2_scalability.md").read_text()
+    assert "0 HDVs (variant)" in table2.splitlines()[0]
+    row6 = next(line for line in table2.splitlines() if line.startswith("| 6 |"))
+    assert row6 == "| 6 | 40.0 ± 14.1 (n=2) | 60.0 ± 14.1 [45.5, 74.0] (n=2) | 80.0 (n=1) | 20.0 [13.0, 28.0] (n=1) | 1 (99) |"
+    assert "intnet/n=6" not in table2 and "intnet/n=4" in table2
+    evaluate.make_tables(results + [fake_result("intersection", "intnet", 0, 60.0, n_agents=6)],
+                         evaluate.Args(results=str(tmp_path)), refs)
+    table2 = (tmp_path / "table2_scalability.md").read_text()
+    assert "| 6 | 40.0 (n=1)" in table2 and "not in this table (runs.md lists them): intersection-hdv0" in table2
+    with pytest.raises(SystemExit, match="mix intersection variants"):
+        evaluate.table2_scenario(results + [fake_result("intersection-hdv1", "intnet", 0, 60.0, n_agents=6)])
