@@ -1849,7 +1849,8 @@ def plot_bars(results: list[dict], args: Args, references: Optional[dict] = None
                 ax.plot(*zip(*points), color="0.35", lw=1.0, ls=style, label=label)
     ax.set_xlabel("number of CAVs")
     ax.set_ylabel("test collision rate (%)")
-    ax.set_title(f"Fig. 6b: collision rate vs agent count ({scenario_title(t2_scenario).lower()})")
+    ax.set_title("Fig. 6b: collision rate vs agent count (intersection)" if t2_scenario == "intersection"
+                 else f"Fig. 6b: collision rate vs agent count\n({scenario_title(t2_scenario)})")
     ax.grid(alpha=0.3)
     if ax.lines:  # below the axes: inside, it hid the rule's line at 5-10 CAVs
         ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2)
