@@ -1028,13 +1028,18 @@ ANY = object()
 """select(..., comm_cost=ANY): runs at every price on links."""
 
 
+def table2_labels(results: list[dict]) -> set[str]:
+    """The intersections (Table IV's and its --n-hdvs variants) that the IntNet and IC3Net runs were trained on."""
+    return {r["scenario"] for r in results if r["method"] in ("intnet", "ic3net")
+            and train.parse_scenario_label(r["scenario"])[0] == "intersection"}
+
+
 def table2_scenario(results: list[dict]) -> str:
     """The intersection that Table II and Fig. 6b are drawn on: Table IV's ("intersection") whenever any IntNet or
     IC3Net run was trained on it; otherwise the one --n-hdvs variant the runs were trained on (e.g. a folder of
     curriculum runs without the human drivers, "intersection-hdv0"), so that its table is not empty. Two variants
     and no "intersection" run: an error, since one table cannot hold two scenarios."""
-    labels = {r["scenario"] for r in results if r["method"] in ("intnet", "ic3net")
-              and train.parse_scenario_label(r["scenario"])[0] == "intersection"}
+    labels = table2_labels(results)
     if "intersection" in labels or not labels:
         return "intersection"
     if len(labels) > 1:
@@ -1334,10 +1339,8 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
                            ["Agent Count", "IntNet collision", "IntNet arrival", "IC3Net collision", "IC3Net arrival"]
                            + [REFERENCE_LABEL.get(n, n) for n in ref_names], rows, csv_rows,
                            [common, budget_note(used), "missing runs: " + (", ".join(missing) or "none"),
-                            "runs on another intersection, not in this table (runs.md lists them): " + (", ".join(sorted(
-                                {r["scenario"] for r in results if r["method"] in ("intnet", "ic3net") and r["scenario"]
-                                 != t2_scenario and train.parse_scenario_label(r["scenario"])[0] == "intersection"}))
-                                or "none"),
+                            "runs on another intersection, not in this table (runs.md lists them): "
+                            + (", ".join(sorted(table2_labels(results) - {t2_scenario})) or "none"),
                             "arrival: % of test episodes in which every CAV arrived (the paper's Table II prints collision "
                             "only; a policy that brakes and times out has few collisions and no arrivals)",
                             REFERENCE_NOTE + "; their cells read collision % (arrival %)"]))
