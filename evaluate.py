@@ -1028,24 +1028,30 @@ ANY = object()
 """select(..., comm_cost=ANY): runs at every price on links."""
 
 
-def table2_labels(results: list[dict]) -> set[str]:
-    """The intersections (Table IV's and its --n-hdvs variants) that the IntNet and IC3Net runs were trained on."""
-    return {r["scenario"] for r in results if r["method"] in ("intnet", "ic3net")
+def intersection_labels(results: list[dict], methods=("intnet", "ic3net")) -> set[str]:
+    """The intersections (Table IV's and its --n-hdvs variants) that the runs of `methods` were trained on."""
+    return {r["scenario"] for r in results if r["method"] in methods
             and train.parse_scenario_label(r["scenario"])[0] == "intersection"}
 
 
-def table2_scenario(results: list[dict]) -> str:
-    """The intersection that Table II and Fig. 6b are drawn on: Table IV's ("intersection") whenever any IntNet or
-    IC3Net run was trained on it; otherwise the one --n-hdvs variant the runs were trained on (e.g. a folder of
-    curriculum runs without the human drivers, "intersection-hdv0"), so that its table is not empty. Two variants
-    and no "intersection" run: an error, since one table cannot hold two scenarios."""
-    labels = table2_labels(results)
+def intersection_scenario(results: list[dict], methods=("intnet", "ic3net")) -> str:
+    """The intersection that a table's intersection cells are drawn on (Table I's column: every method; Table II
+    and Fig. 6b: IntNet and IC3Net; Table III: IntNet): Table IV's ("intersection") whenever any run of `methods`
+    was trained on it; otherwise the one --n-hdvs variant those runs were trained on (e.g. a folder of runs without
+    the human drivers, "intersection-hdv0"), so that the table is not empty. Two variants and no "intersection"
+    run: an error, since one table cannot hold two scenarios."""
+    labels = intersection_labels(results, methods)
     if "intersection" in labels or not labels:
         return "intersection"
     if len(labels) > 1:
-        raise SystemExit(f"evaluate.py: Table II would mix intersection variants {sorted(labels)}: put each variant's "
+        raise SystemExit(f"evaluate.py: one table would mix intersection variants {sorted(labels)}: put each variant's "
                          f"runs in its own --results folder (evaluate.py --runs ... --only ...)")
     return labels.pop()
+
+
+def table2_scenario(results: list[dict]) -> str:
+    """The intersection that Table II and Fig. 6b are drawn on (intersection_scenario of IntNet's and IC3Net's runs)."""
+    return intersection_scenario(results, ("intnet", "ic3net"))
 
 
 def select(results: list[dict], comm_cost=0.0, comm_target=None, **want) -> list[dict]:
@@ -1258,11 +1264,14 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
               "with one seed it covers the test episodes' noise only], n = seeds")
     out = []
 
-    # Table I: arrival % per method and scenario (main settings), then the reference rows.
+    # Table I: arrival % per method and scenario (main settings), then the reference rows. The intersection
+    # column is Table IV's, or the one --n-hdvs variant the runs were trained on when none was trained on Table IV's.
+    t1_intersection = intersection_scenario(results, tuple(METHOD_ORDER))
+    columns = [t1_intersection if sc == "intersection" else sc for sc in SCENARIO_LABEL]
     rows, csv_rows, missing, used, flagged = [], [], [], [], []
     for method in METHOD_ORDER:
         row = [METHOD_LABEL[method]]
-        for sc in SCENARIO_LABEL:
+        for sc in columns:
             runs = select(main_config(results, sc), method=method)
             used += runs
             floor = best_constant(references.get((sc, default_n(sc)), {}))
@@ -1275,7 +1284,7 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
             if beats is False:
                 flagged.append(f"{method}/{sc}")
         # the paper's three scenarios together: mean of the three cells, CI stratified by scenario (rliable)
-        strata = [select(main_config(results, sc), method=method) for sc in PAPER_SCENARIOS]
+        strata = [select(main_config(results, sc), method=method) for sc in columns if train.parse_scenario_label(sc)[0] in PAPER_SCENARIOS]
         if all(strata):
             means = [aggregate([r["arrival_rate"] for r in runs])[0] for runs in strata]
             low, high = runs_ci(strata, "arrival_rate")
@@ -1286,21 +1295,24 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
         else:
             row.append("-")
         rows.append(row)
-    for name in reference_names(references):
+    for name in reference_names({k: v for k, v in references.items() if k[0] in columns}):
         row = [REFERENCE_LABEL.get(name, name)]
-        for sc in SCENARIO_LABEL:
+        for sc in columns:
             ref = references.get((sc, default_n(sc)), {}).get(name)
             row.append("-" if ref is None else f"{ref['arrival_rate']:.1f}")
             if ref is not None:
                 csv_rows.append({**stat_row({"method": name, "scenario": sc}, [ref], "arrival_rate"), "beats_best_constant": None})
-        refs3 = [references.get((sc, default_n(sc)), {}).get(name) for sc in PAPER_SCENARIOS]
+        refs3 = [references.get((sc, default_n(sc)), {}).get(name) for sc in columns
+                 if train.parse_scenario_label(sc)[0] in PAPER_SCENARIOS]
         row.append("-" if None in refs3 else f"{np.mean([r['arrival_rate'] for r in refs3]):.1f}")
         rows.append(row)
-    floors = ", ".join(f"{scenario_title(sc)}: {f[0]} {f[1]:.1f}%" for sc in SCENARIO_LABEL
+    floors = ", ".join(f"{scenario_title(sc)}: {f[0]} {f[1]:.1f}%" for sc in columns
                        if (f := best_constant(references.get((sc, default_n(sc)), {}))))
     out.append(write_table(os.path.join(args.results, "table1_arrival"), f"Table I: test arrival rate (%), scenarios {args.env_version}",
-                           ["Method"] + list(SCENARIO_LABEL.values()) + ["Mean of the paper's 3"], rows, csv_rows,
+                           ["Method"] + [scenario_title(sc) for sc in columns] + ["Mean of the paper's 3"], rows, csv_rows,
                            [common, budget_note(used), "missing runs: " + (", ".join(missing) or "none"),
+                            "runs on another intersection, not in this table (runs.md lists them): "
+                            + (", ".join(sorted(intersection_labels(results, tuple(METHOD_ORDER)) - {t1_intersection})) or "none"),
                             REFERENCE_NOTE, "best constant action per scenario: " + (floors or "not evaluated"),
                             "† = does not beat the best constant action beyond its 95% interval (Wilson, test episodes "
                             "pooled over seeds): " + (", ".join(flagged) or "none"),
@@ -1340,7 +1352,7 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
                            + [REFERENCE_LABEL.get(n, n) for n in ref_names], rows, csv_rows,
                            [common, budget_note(used), "missing runs: " + (", ".join(missing) or "none"),
                             "runs on another intersection, not in this table (runs.md lists them): "
-                            + (", ".join(sorted(table2_labels(results) - {t2_scenario})) or "none"),
+                            + (", ".join(sorted(intersection_labels(results) - {t2_scenario})) or "none"),
                             "arrival: % of test episodes in which every CAV arrived (the paper's Table II prints collision "
                             "only; a policy that brakes and times out has few collisions and no arrivals)",
                             REFERENCE_NOTE + "; their cells read collision % (arrival %)"]))
@@ -1348,7 +1360,8 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
     # Table III: IntNet in the intersection with and without the scheduler.
     # Priced runs (--comm-cost, not in the paper) get one row each below the paper's two.
     rows, csv_rows, missing, used = [], [], [], []
-    cell = dict(scenario="intersection", method="intnet", n_agents=default_n("intersection"), horizon=2)
+    t3_scenario = intersection_scenario(results, ("intnet",))  # Table IV's, or the runs' one --n-hdvs variant
+    cell = dict(scenario=t3_scenario, method="intnet", n_agents=default_n(t3_scenario), horizon=2)
     settings = [("No Scheduler", False, {}), ("Scheduler", True, {})]  # (label, scheduler, price: select's arguments)
     settings += [(f"Scheduler, {label}", True, price) for label, price in link_prices(results)]
     for label, sched, price in settings:
@@ -1360,12 +1373,13 @@ def make_tables(results: list[dict], args: Args, references: Optional[dict] = No
         csv_rows += stats
         if not runs and not price:
             missing.append(label)
-    refs = references.get(("intersection", default_n("intersection")), {})  # floor and ceiling, same test seeds
+    refs = references.get((t3_scenario, default_n(t3_scenario)), {})  # floor and ceiling, same test seeds
     for name in floor_and_ceiling(refs):
         rows.append([REFERENCE_LABEL[name], "-", "-", "-", f"{refs[name]['arrival_rate']:.1f}"])
         csv_rows.append(stat_row({"setting": name}, [refs[name]], "arrival_rate"))
     out.append(write_table(os.path.join(args.results, "table3_scheduler"),
-                           "Table III: effect of the communication scheduler (IntNet, intersection)",
+                           "Table III: effect of the communication scheduler (IntNet, "
+                           + ("intersection" if t3_scenario == "intersection" else scenario_title(t3_scenario)) + ")",
                            ["", "Graph Density", "Bytes / agent / step", "Fleet bytes / step", "Success rate (%)"], rows, csv_rows,
                            [common, "graph density: links received / possible directed links between active "
                             "CAVs within 60 m, pooled over an episode's steps and both rounds, averaged over episodes",

@@ -752,3 +752,30 @@ def test_table2_is_drawn_on_the_runs_intersection_variant_when_no_table_iv_run_e
     assert "| 6 | 40.0 (n=1)" in table2 and "not in this table (runs.md lists them): intersection-hdv0" in table2
     with pytest.raises(SystemExit, match="mix intersection variants"):
         evaluate.table2_scenario(results + [fake_result("intersection-hdv1", "intnet", 0, 60.0, n_agents=6)])
+
+
+def test_tables_i_and_iii_take_the_runs_intersection_variant_when_no_table_iv_run_exists(tmp_path):
+    """A folder of runs trained without the human drivers fills Table I's intersection column and Table III with
+    its own runs and its own variant's references (not left empty, not mixed with Table IV's references); beside a
+    Table IV run the column stays Table IV's and names the variant it leaves out."""
+    results = [fake_result("intersection-hdv0", "intnet", s, a) for s, a in ((0, 98.0), (1, 94.0))]
+    results += [fake_result("intersection-hdv0", "intnet", 0, 90.0, scheduler=False)]
+    results += [fake_result("intersection-hdv0", "nocomm", 0, 95.0)]
+    refs = {("intersection-hdv0", 4): {"rule": fake_reference("rule", 100.0, "intersection-hdv0"),
+                                       "constant:IDLE": fake_reference("constant:IDLE", 31.0, "intersection-hdv0")},
+            ("intersection", 4): {"rule": fake_reference("rule", 99.0, "intersection")}}
+    evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)), refs)
+    table1 = (tmp_path / "table1_arrival.md").read_text().splitlines()
+    header = table1[2]
+    assert "Intersection, 0 HDVs (variant)" in header
+    column = header.split(" | ").index("Intersection, 0 HDVs (variant)")
+    cells = {line.split(" | ")[0].lstrip("| "): line.split(" | ")[column] for line in table1[4:] if line.startswith("|")}
+    assert cells["IntNet (Ours)"].startswith("96.0 ± 2.8") and cells["No Comm"].startswith("95.0")
+    assert cells["*rule (privileged)*"] == "100.0" and cells["*always IDLE*"] == "31.0"
+    table3 = (tmp_path / "table3_scheduler.md").read_text()
+    assert "0 HDVs (variant)" in table3.splitlines()[0] and "missing runs: none" in table3
+    assert "| No Scheduler | 0.50 (n=1) | 3152 (n=1) | 1000 (n=1) | 90.0" in table3
+    assert "| Scheduler |" in table3 and "| 96.0 ± 2.8" in table3.split("| Scheduler |")[1].splitlines()[0]
+    evaluate.make_tables(results + [fake_result("intersection", "nocomm", 0, 55.0)], evaluate.Args(results=str(tmp_path)), refs)
+    table1 = (tmp_path / "table1_arrival.md").read_text()
+    assert "| Intersection |" in table1 and "not in this table (runs.md lists them): intersection-hdv0" in table1
