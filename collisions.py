@@ -84,6 +84,23 @@ def parse_args(argv=None) -> Args:
     return args
 
 
+def exit_routes(network, vehicle) -> list:
+    """One route polyline per exit a vehicle on its approach road may take (every exit but its entry's), in exit
+    order: what an observer who does not know its planned turn has to allow for."""
+    approach = vehicle.route[0]  # ("o<k>", "ir<k>", 0): the approach road k
+    k = approach[1][2:]
+    return [rules._RoutePolyline(network, [approach, (f"ir{k}", f"il{x}", None), (f"il{x}", f"o{x}", None)])
+            for x in range(4) if str(x) != k]
+
+
+def possible_routes(routes: list, position: np.ndarray, off_route: float = 1.5) -> list:
+    """The routes (of exit_routes) a vehicle at `position` may still be driving: those within `off_route` metres
+    of it (all three on its approach, the one it took once it has turned), or the nearest one if a turn swings
+    it wide."""
+    off = [float(np.linalg.norm(r.pose(np.array(r.project(position)))[0] - position)) for r in routes]
+    return [r for r, d in zip(routes, off) if d < off_route] or [routes[int(np.argmin(off))]]
+
+
 class RuleHDVTurnsUnknown(rules.IntersectionRule):
     """rules.IntersectionRule without the human drivers' planned exits (a diagnostic, in no table). It still
     reads every vehicle's position and speed and the CAVs' routes, but a human driver on its approach may
@@ -96,21 +113,11 @@ class RuleHDVTurnsUnknown(rules.IntersectionRule):
     def reset(self, env, seed: int) -> None:
         super().reset(env, seed)
         network, cavs = env.core.road.network, set(map(id, env.core.controlled_vehicles))
-        self.exits = {}  # id(human driver) -> one route polyline per exit it may take
-        for v in env.core.road.vehicles:
-            if id(v) not in cavs:
-                approach = v.route[0]  # ("o<k>", "ir<k>", 0): the approach road k
-                k = approach[1][2:]
-                self.exits[id(v)] = [rules._RoutePolyline(network, [approach, (f"ir{k}", f"il{x}", None),
-                                                                    (f"il{x}", f"o{x}", None)])
-                                     for x in range(4) if str(x) != k]
+        self.exits = {id(v): exit_routes(network, v) for v in env.core.road.vehicles if id(v) not in cavs}
 
     def possible_routes(self, h) -> list:
-        """The routes human driver h may still be driving: those within OFF_ROUTE of where it is (all three on
-        its approach, the one it took once it has turned), or the nearest one if a turn swings it wide."""
-        routes = self.exits[id(h)]
-        off = [float(np.linalg.norm(r.pose(np.array(r.project(h.position)))[0] - h.position)) for r in routes]
-        return [r for r, d in zip(routes, off) if d < self.OFF_ROUTE] or [routes[int(np.argmin(off))]]
+        """The routes human driver h may still be driving (possible_routes)."""
+        return possible_routes(self.exits[id(h)], h.position, self.OFF_ROUTE)
 
     def _hdv_reservations(self, steps_left: int) -> list:
         """The rule's reservations with each human driver on each of its possible routes: the rule's own
