@@ -13,8 +13,9 @@ the test seeds evaluate.py uses (env seeds 10**9 + i), on env.py:
   rule              the privileged rule: every route and every plan (a central reservation list)
   rule-routes       decentralised: each CAV knows where every other CAV is, how fast it goes and where it
                     will turn, but not its plan. It yields to every CAV nearer the box than itself (which
-                    everyone can measure), predicting that each holds its present speed along its route, and
-                    ignores those further back, which yield to it. No reservations are shared.
+                    everyone can measure), keeping clear of each as the rule keeps clear of a human driver,
+                    whose plan it does not know either: holding its present speed or braking (--modes), along
+                    its route; it ignores those further back, which yield to it. No reservations are shared.
   rule-routes-60    the same, seeing the others within the LiDAR's 80 m only and knowing the routes of those
                     within the comm range (60 m) only: any turn still open for the others (IntNet's reach,
                     if its messages told it the senders' turns)
@@ -66,6 +67,7 @@ class DecentralisedRule(rules.IntersectionRule):
     SEE_RANGE = math.inf  # [m] the other CAVs a CAV sees
     ROUTES_RANGE = math.inf  # [m] the other CAVs whose planned turn a CAV knows
     OFF_ROUTE = 1.5  # [m] collisions.possible_routes: a vehicle further than this from a route is not on it
+    MODES = ("constant", "brake")  # the ways another CAV may drive next (predicted): --modes
 
     def reset(self, env, seed: int) -> None:
         super().reset(env, seed)
@@ -82,23 +84,27 @@ class DecentralisedRule(rules.IntersectionRule):
         return exit_offset + self.core.exit_distance
 
     def predicted(self, j: int, steps_left: int, route_known: bool) -> list:
-        """Footprints of CAV j holding its present speed (IDLE with the target at its speed) for the rest of the
-        episode: along its own route if `route_known`, else along each route its position still allows."""
+        """Footprints of CAV j for the rest of the episode, one per mode of MODES (as the rule predicts a human
+        driver, whose plan it does not know either): "constant", holding its present speed (IDLE with the target
+        at that speed), and "brake", SLOWER at every step; along its own route if `route_known`, else along each
+        route its position still allows."""
         v = self.core.controlled_vehicles[j]
         if route_known:
             candidates = [(self.routes[id(v)], self.arrive_s[j])]
         else:
             open_routes = collisions.possible_routes([r for r, _ in self.exits[j]], v.position, self.OFF_ROUTE)
             candidates = [(r, s) for r, s in self.exits[j] if any(r is o for o in open_routes)]
-        plan = np.full((1, steps_left), ACTIONS["IDLE"])
+        plans = {"constant": ACTIONS["IDLE"], "brake": ACTIONS["SLOWER"]}
         footprints = []
         for route, arrive_s in candidates:
-            s, _ = self._rollout(route.project(v.position), v.speed, v.speed, plan)
-            arrived = s[0] >= arrive_s
-            step_of = np.arange(s.shape[1]) // self.frequency  # as _presence: on the road up to its arrival step
-            last_step = step_of[np.argmax(arrived)] if arrived.any() else step_of[-1]
-            xy, heading = route.pose(s[0])
-            footprints.append({"xy": xy, "heading": heading, "present": step_of <= last_step, "ignore": None})
+            for mode in self.MODES:
+                plan = np.full((1, steps_left), plans[mode])
+                s, _ = self._rollout(route.project(v.position), v.speed, v.speed, plan)
+                arrived = s[0] >= arrive_s
+                step_of = np.arange(s.shape[1]) // self.frequency  # as _presence: on the road up to its arrival step
+                last_step = step_of[np.argmax(arrived)] if arrived.any() else step_of[-1]
+                xy, heading = route.pose(s[0])
+                footprints.append({"xy": xy, "heading": heading, "present": step_of <= last_step, "ignore": None})
         return footprints
 
     def act(self, env) -> dict:
@@ -160,6 +166,9 @@ class Args:
     """test episodes per policy and CAV count"""
     first_episode: int = 0
     """index of the first test episode (evaluate.py's --first-episode: 0 = the tables' test seeds)"""
+    modes: str = "constant,brake"
+    """how a CAV predicts the others it yields to (the decentralised rules): comma-separated of constant (holding
+    its present speed), brake (SLOWER at every step)"""
     results: str = os.path.join("runs", "information")
     """output folder (the committed one, results/information, only when named)"""
 
@@ -177,6 +186,9 @@ def parse_args(argv=None) -> Args:
     unknown = [p for p in args.policies.split(",") if p not in POLICIES]
     if unknown:
         parser.error(f"--policies: unknown {unknown}; valid: {', '.join(POLICIES)}")
+    modes = args.modes.split(",")
+    if not modes or any(m not in ("constant", "brake") for m in modes) or len(set(modes)) != len(modes):
+        parser.error(f"--modes: comma-separated of constant, brake, each once; got {args.modes!r}")
     if args.n_hdvs is not None and not 0 <= args.n_hdvs <= 8:
         parser.error(f"--n-hdvs must be in 0..8 (env.py), got {args.n_hdvs}")
     if args.episodes <= 0 or args.first_episode < 0:
@@ -192,7 +204,10 @@ def play(name: str, n_agents: int, args: Args) -> dict:
     records = []
     indices = range(args.first_episode, args.first_episode + args.episodes)
     for i in tqdm(indices, desc=f"{name} n={n_agents}", unit="ep", leave=False, dynamic_ncols=True):
-        episode = evaluate.play_reference_episode(env, POLICIES[name](), i)
+        policy = POLICIES[name]()
+        if isinstance(policy, DecentralisedRule):
+            policy.MODES = tuple(args.modes.split(","))
+        episode = evaluate.play_reference_episode(env, policy, i)
         crash = collisions.classify(env.core)
         records.append({"arrived_all": bool(episode["metrics"]["arrived_all"]),
                         "collided": bool(episode["metrics"]["collided"]),
@@ -202,7 +217,8 @@ def play(name: str, n_agents: int, args: Args) -> dict:
     pairs = Counter(r["pair"] for r in records if r.get("pair"))
     arrival = 100.0 * sum(r["arrived_all"] for r in records) / n
     collision = 100.0 * sum(r["collided"] for r in records) / n
-    return {"policy": name, "n_agents": n_agents, "n_hdvs": args.n_hdvs, "episodes": n,
+    modes = args.modes if issubclass(POLICIES[name], DecentralisedRule) else "-"
+    return {"policy": name, "modes": modes, "n_agents": n_agents, "n_hdvs": args.n_hdvs, "episodes": n,
             "arrival_rate": arrival, "collision_rate": collision, "timeout_rate": 100.0 - arrival - collision,
             "discounted_team_return": float(np.mean([r["discounted_team_return"] for r in records])),
             "CAV-HDV %": 100.0 * sum(r["kind"] == "CAV-HDV" for r in records) / n,
@@ -211,7 +227,7 @@ def play(name: str, n_agents: int, args: Args) -> dict:
 
 def markdown(rows: list[dict], args: Args) -> str:
     first = train.EVAL_SEED_OFFSET + args.first_episode
-    cols = ["policy", "n_agents", "arrival_rate", "collision_rate", "timeout_rate", "discounted_team_return",
+    cols = ["policy", "modes", "n_agents", "arrival_rate", "collision_rate", "timeout_rate", "discounted_team_return",
             "CAV-HDV %", "CAV-CAV pairs"]
     fmt = lambda v: f"{v:.2f}" if isinstance(v, float) and abs(v) < 20 and v != int(v) else (  # noqa: E731
         f"{v:.0f}" if isinstance(v, float) else str(v))
@@ -220,22 +236,23 @@ def markdown(rows: list[dict], args: Args) -> str:
              "| " + " | ".join(c.replace("_rate", " %").replace("_", " ") for c in cols) + " |", "|" + "---|" * len(cols)]
     lines += ["| " + " | ".join(fmt(r[c]) for c in cols) + " |" for r in rows]
     lines += ["", "- rule: the privileged rule (every route and plan, a central reservation list); rule-routes: "
-              "decentralised, each CAV yields to the CAVs nearer the box, predicting they hold their speed along their "
-              "known routes; rule-routes-60: the same, seeing 80 m and knowing routes within 60 m; rule-local: no "
+              "decentralised, each CAV yields to the CAVs nearer the box, keeping clear of each one holding its speed or "
+              "braking (--modes) along its known route; rule-routes-60: the same, seeing 80 m and knowing routes within 60 m; rule-local: no "
               "routes known, any turn still open (information.py's docstring).",
               "- timeout: neither every CAV arrived nor any crashed by the last step; discounted team return: gamma 0.9, "
               "as evaluate.py's.",
               "- CAV-CAV pairs: crashes of exactly two CAVs, by how their approach roads meet and their planned turns "
               "(collisions.classify).",
               f"- `python information.py --n-agents {args.n_agents} --n-hdvs {args.n_hdvs} --policies {args.policies} "
-              f"--episodes {args.episodes} --first-episode {args.first_episode}`"]
+              f"--modes {args.modes} --episodes {args.episodes} --first-episode {args.first_episode}`"]
     return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
     os.makedirs(args.results, exist_ok=True)
-    stem = os.path.join(args.results, "information" + ("" if args.n_hdvs == 0 else f"_hdv{args.n_hdvs}"))
+    stem = os.path.join(args.results, "information" + ("" if args.n_hdvs == 0 else f"_hdv{args.n_hdvs}")
+                        + ("" if args.modes == Args.modes else "_" + args.modes.replace(",", "+")))
     rows = []
     for n in [int(x) for x in args.n_agents.split(",")]:
         for name in args.policies.split(","):
