@@ -60,8 +60,8 @@ from actions import ACTIONS
 
 class DecentralisedRule(rules.IntersectionRule):
     """The rule's planner without the central reservation list (see the module docstring): CAV i plans against
-    the CAVs nearer the box than itself, each predicted to hold its present speed along its route (known
-    within ROUTES_RANGE, else every route its position allows), seen within SEE_RANGE."""
+    the CAVs nearer the box than itself, seen within SEE_RANGE, each predicted in every mode of MODES along its
+    route (known within ROUTES_RANGE, else every route its position allows)."""
 
     name = "rule-routes"
     SEE_RANGE = math.inf  # [m] the other CAVs a CAV sees
@@ -72,7 +72,7 @@ class DecentralisedRule(rules.IntersectionRule):
     def reset(self, env, seed: int) -> None:
         super().reset(env, seed)
         core = env.core
-        # per CAV: (route polyline, s at which it arrives) for each exit it may take, and for its own route
+        # per CAV: (route polyline, s at which it arrives) for each exit it may take
         self.exits = []
         for v in core.controlled_vehicles:
             routes = collisions.exit_routes(core.road.network, v)
