@@ -150,6 +150,10 @@ class Args:
     """--channel-sweep: comma-separated packet losses p (1 = nothing received)"""
     sweep_delays: str = SWEEP_DELAYS
     """--channel-sweep: comma-separated delays d (steps)"""
+    compare_with: Optional[str] = None
+    """a table1_arrival.csv of another results folder (e.g. results/table1_arrival.csv): after the tables, write
+    comparison.{md,csv}, each Table I cell of these runs inside, above or below that folder's 95% interval of the
+    same cell, beside the same seeds' numbers there (compare_table1)"""
 
 
 def episode_indices(args: Args) -> range:
@@ -221,8 +225,15 @@ def parse_args(argv=None) -> Args:
     for path in args.runs.split(",") if args.method is None else []:
         if not os.path.isdir(path):
             parser.error(f"--runs {path}: no such folder")
+    if args.compare_with is not None and not (os.path.isfile(args.compare_with)
+                                              and os.path.basename(args.compare_with) == "table1_arrival.csv"):
+        parser.error(f"--compare-with must name a table1_arrival.csv that evaluate.py wrote (e.g. "
+                     f"results/table1_arrival.csv), got {args.compare_with!r}")
     if args.results is None:
         args.results = default_results(args.runs)
+    if args.compare_with is not None and os.path.abspath(os.path.dirname(args.compare_with)) == os.path.abspath(args.results):
+        parser.error(f"--compare-with {args.compare_with} lies in --results {args.results}, which this evaluation "
+                     f"rewrites: compare against another folder's table")
     return args
 
 
@@ -1082,6 +1093,87 @@ def link_prices(results: list[dict]) -> list[tuple[str, dict]]:
 def main_config(results: list[dict], scenario: str) -> list[dict]:
     """Runs with the paper's main settings: default CAV count, H = 2, scheduler on."""
     return select(results, scenario=scenario, n_agents=default_n(scenario), horizon=2, scheduler=True)
+
+
+def read_rows(path: str) -> list[dict]:
+    """A CSV written by write_table, as a list of dicts of strings."""
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def as_number(text) -> float:
+    """A CSV field as a float ('' and 'None' read as nan)."""
+    try:
+        return float(text)
+    except (TypeError, ValueError):
+        return float("nan")
+
+
+def compare_table1(results_dir: str, against: str) -> str:
+    """comparison.{md,csv}: each Table I cell these runs fill, against the same cell of another results
+    folder's table1_arrival.csv (--compare-with): inside, above or below that cell's 95% interval.
+
+    This is the check that a change of settings (or of code) does not cost anything elsewhere: rerun seed 0
+    of each cell with the change, evaluate it into its own folder with --compare-with results/table1_arrival.csv,
+    and read one verdict per cell. One seed against a 3-seed interval is a screen, not a test: a cell that
+    lands below is rerun at every seed before it is called moved. Beside the verdict stand the same seeds'
+    numbers from the other folder's table1_runs.csv (a paired view: same seed, same test episodes) and this
+    run's collision rate and discounted return, so that no arrival rate is read alone.
+
+    Both folders must have been played on the same test episodes: their reference policies (the rule and
+    the best constant action of table1_runs.csv) must agree, or this raises ValueError."""
+    base = os.path.dirname(os.path.abspath(against))
+    old_cells = {(r["method"], r["scenario"]): r for r in read_rows(against)}
+    new_cells = [r for r in read_rows(os.path.join(results_dir, "table1_arrival.csv"))
+                 if r["method"] in METHOD_ORDER and not r["scenario"].startswith("mean:") and int(r["n_seeds"] or 0) > 0]
+    new_runs = read_rows(os.path.join(results_dir, "table1_runs.csv"))
+    old_runs_path = os.path.join(base, "table1_runs.csv")
+    old_runs = read_rows(old_runs_path) if os.path.exists(old_runs_path) else []
+    refs_new = {(r["scenario"], r["policy"]): r for r in new_runs if r["seed"] in ("", "None")}
+    refs_old = {(r["scenario"], r["policy"]): r for r in old_runs if r["seed"] in ("", "None")}
+    for key in sorted(set(refs_new) & set(refs_old)):
+        a, b = as_number(refs_new[key]["arrival_rate"]), as_number(refs_old[key]["arrival_rate"])
+        if abs(a - b) > 1e-6:
+            raise ValueError(f"--compare-with {against}: {key[1]} arrives in {b:.1f}% of its test episodes on {key[0]} "
+                             f"there and {a:.1f}% here: the two tables were not played on the same test episodes "
+                             f"(--episodes / --first-episode) or the same scenario version; compare like with like")
+    rows, csv_rows = [], []
+    for cell in new_cells:
+        method, sc = cell["method"], cell["scenario"]
+        new_mean = as_number(cell["mean"])
+        old = old_cells.get((method, sc))
+        low, high = (as_number(old["ci95_low"]), as_number(old["ci95_high"])) if old else (float("nan"),) * 2
+        if old is None or int(old["n_seeds"] or 0) == 0:
+            verdict = "no cell there"
+        elif math.isnan(low):
+            verdict = "no interval there"
+        else:
+            verdict = "below" if new_mean < low - 1e-9 else "above" if new_mean > high + 1e-9 else "inside"
+        seeds = cell["seeds"].split()
+        mine = [r for r in new_runs if r["policy"] == method and r["scenario"] == sc and r["seed"] in seeds]
+        theirs = [r for r in old_runs if r["policy"] == method and r["scenario"] == sc and r["seed"] in seeds]
+
+        def triple(runs):
+            if len(runs) != len(seeds):
+                return "-"
+            return " / ".join(f"{np.mean([as_number(r[f]) for r in runs]):.{d}f}"
+                              for f, d in (("arrival_rate", 0), ("collision_rate", 0), ("discounted_team_return", 2)))
+        old_text = "-" if old is None or int(old["n_seeds"] or 0) == 0 else (
+            f"{as_number(old['mean']):.1f}" + ("" if math.isnan(low) else f" [{low:.1f}, {high:.1f}]") + f" (n={old['n_seeds']})")
+        rows.append([METHOD_LABEL.get(method, method), scenario_title(sc), " ".join(seeds), triple(mine),
+                     old_text, triple(theirs), f"**{verdict}**"])
+        csv_rows.append({"method": method, "scenario": sc, "seeds": " ".join(seeds), "arrival_rate": new_mean,
+                         "other_mean": as_number(old["mean"]) if old else float("nan"), "other_ci95_low": low,
+                         "other_ci95_high": high, "other_n_seeds": int(old["n_seeds"] or 0) if old else 0,
+                         "verdict": verdict})
+    return write_table(os.path.join(results_dir, "comparison"), f"Table I's cells here against {against}",
+                       ["Method", "Scenario", "Seeds", "Here: arrival % / collision % / discounted return",
+                        "There: the cell's arrival % [95% CI] (n)", "There, same seeds: arrival / collision / return",
+                        "Verdict (here's arrival against there's 95% CI)"], rows, csv_rows,
+                       [f"here: {results_dir}; there: {against} (its interval: the two-stage bootstrap of Table I)",
+                        "one seed against a cell's interval is a screen: a cell below is rerun at every seed before it "
+                        "is called moved", "both folders' reference policies agree on every shared scenario "
+                        "(same test episodes)"])
 
 
 def write_table(path_stem: str, title: str, header: list[str], rows: list[list[str]], csv_rows: list[dict],
@@ -2236,6 +2328,9 @@ def evaluate_main(args: Args) -> int:
         for result in results:
             key = (result["scenario"], result["n_agents"])
             print(run_line(result, references.get(key, {}) if result.get("env_version") == args.env_version else {}))
+        if args.compare_with is not None:
+            print("\n" + compare_table1(args.results, args.compare_with))
+            written.append(os.path.join(args.results, "comparison.md"))
         results = of_version(results, args.env_version)
         written += plot_bars(results, args, references)
         written += plot_bandwidth(results, args, references)

@@ -779,3 +779,54 @@ def test_tables_i_and_iii_take_the_runs_intersection_variant_when_no_table_iv_ru
     evaluate.make_tables(results + [fake_result("intersection", "nocomm", 0, 55.0)], evaluate.Args(results=str(tmp_path)), refs)
     table1 = (tmp_path / "table1_arrival.md").read_text()
     assert "| Intersection |" in table1 and "not in this table (runs.md lists them): intersection-hdv0" in table1
+
+
+def write_table1(folder, cells, runs):
+    """A results folder's table1_arrival.csv and table1_runs.csv with the fields evaluate.py writes."""
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / "table1_arrival.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, ["method", "scenario", "metric", "mean", "std", "ci95_low", "ci95_high", "n_seeds", "seeds"])
+        writer.writeheader()
+        for method, scenario, mean, low, high, seeds in cells:
+            writer.writerow({"method": method, "scenario": scenario, "metric": "arrival_rate", "mean": mean, "std": "",
+                             "ci95_low": low, "ci95_high": high, "n_seeds": len(seeds.split()), "seeds": seeds})
+    with open(folder / "table1_runs.csv", "w", newline="") as fh:
+        writer = csv.DictWriter(fh, ["scenario", "policy", "seed", "arrival_rate", "collision_rate", "discounted_team_return"])
+        writer.writeheader()
+        for scenario, policy, seed, arrival, collision, ret in runs:
+            writer.writerow({"scenario": scenario, "policy": policy, "seed": seed, "arrival_rate": arrival,
+                             "collision_rate": collision, "discounted_team_return": ret})
+
+
+def test_compare_with_places_each_cell_against_the_other_interval(tmp_path):
+    """--compare-with: a cell below the other folder's 95% interval reads 'below', one in it 'inside', one over
+    it 'above'; the same seed's numbers there stand beside it; a cell the other folder lacks says so."""
+    there, here = tmp_path / "there", tmp_path / "here"
+    write_table1(there, [("nocomm", "merge", 80, 70, 90, "0 1 2"), ("intnet", "merge", 85, 80, 89, "0 1 2"),
+                         ("magic", "merge", 86, 81, 91, "0 1 2")],
+                 [("merge", "nocomm", 0, 78, 20, 5.9), ("merge", "nocomm", 1, 88, 10, 6.2), ("merge", "intnet", 0, 84, 15, 6.0), ("merge", "magic", 0, 90, 9, 6.1),
+                  ("merge", "rule", "", 97, 0, 6.03)])
+    write_table1(here, [("nocomm", "merge", 69, "", "", "0"), ("intnet", "merge", 85, "", "", "0"),
+                        ("magic", "merge", 92, "", "", "0"), ("commnet", "merge", 75, "", "", "0"),
+                        ("ic3net", "merge", "", "", "", "")],  # a cell without runs is not compared
+                 [("merge", "nocomm", 0, 69, 30, 5.1), ("merge", "intnet", 0, 85, 14, 6.0), ("merge", "magic", 0, 92, 8, 6.2),
+                  ("merge", "commnet", 0, 75, 25, 5.5), ("merge", "rule", "", 97, 0, 6.03)])
+    text = evaluate.compare_table1(str(here), str(there / "table1_arrival.csv"))
+    with open(here / "comparison.csv") as fh:
+        verdicts = {r["method"]: r["verdict"] for r in csv.DictReader(fh)}
+    assert verdicts == {"nocomm": "below", "intnet": "inside", "magic": "above", "commnet": "no cell there"}
+    no_comm = next(line for line in text.splitlines() if line.startswith("| No Comm"))
+    assert "69 / 30 / 5.10" in no_comm and "80.0 [70.0, 90.0] (n=3)" in no_comm and "78 / 20 / 5.90" in no_comm
+
+
+def test_compare_with_refuses_tables_of_other_test_episodes(tmp_path):
+    """Two folders whose reference policies disagree were not played on the same test episodes: no verdicts."""
+    there, here = tmp_path / "there", tmp_path / "here"
+    write_table1(there, [("nocomm", "merge", 80, 70, 90, "0 1 2")], [("merge", "rule", "", 97, 0, 6.03)])
+    write_table1(here, [("nocomm", "merge", 80, "", "", "0")], [("merge", "rule", "", 93, 0, 5.9)])
+    with pytest.raises(ValueError, match="not played on the same test episodes"):
+        evaluate.compare_table1(str(here), str(there / "table1_arrival.csv"))
+    with pytest.raises(SystemExit):
+        evaluate.parse_args(["--runs", str(tmp_path), "--compare-with", str(there / "table1_runs.csv")])
+    with pytest.raises(SystemExit):  # the table compared against would be rewritten by this evaluation
+        evaluate.parse_args(["--runs", str(tmp_path), "--results", str(there), "--compare-with", str(there / "table1_arrival.csv")])
