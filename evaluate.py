@@ -1142,8 +1142,9 @@ def compare_table1(results_dir: str, against: str) -> str:
         method, sc = cell["method"], cell["scenario"]
         new_mean = as_number(cell["mean"])
         old = old_cells.get((method, sc))
+        old_n = int(old["n_seeds"] or 0) if old else 0
         low, high = (as_number(old["ci95_low"]), as_number(old["ci95_high"])) if old else (float("nan"),) * 2
-        if old is None or int(old["n_seeds"] or 0) == 0:
+        if old_n == 0:
             verdict = "no cell there"
         elif math.isnan(low):
             verdict = "no interval there"
@@ -1158,13 +1159,13 @@ def compare_table1(results_dir: str, against: str) -> str:
                 return "-"
             return " / ".join(f"{np.mean([as_number(r[f]) for r in runs]):.{d}f}"
                               for f, d in (("arrival_rate", 0), ("collision_rate", 0), ("discounted_team_return", 2)))
-        old_text = "-" if old is None or int(old["n_seeds"] or 0) == 0 else (
+        old_text = "-" if old_n == 0 else (
             f"{as_number(old['mean']):.1f}" + ("" if math.isnan(low) else f" [{low:.1f}, {high:.1f}]") + f" (n={old['n_seeds']})")
         rows.append([METHOD_LABEL.get(method, method), scenario_title(sc), " ".join(seeds), triple(mine),
                      old_text, triple(theirs), f"**{verdict}**"])
         csv_rows.append({"method": method, "scenario": sc, "seeds": " ".join(seeds), "arrival_rate": new_mean,
                          "other_mean": as_number(old["mean"]) if old else float("nan"), "other_ci95_low": low,
-                         "other_ci95_high": high, "other_n_seeds": int(old["n_seeds"] or 0) if old else 0,
+                         "other_ci95_high": high, "other_n_seeds": old_n,
                          "verdict": verdict})
     return write_table(os.path.join(results_dir, "comparison"), f"Table I's cells here against {against}",
                        ["Method", "Scenario", "Seeds", "Here: arrival % / collision % / discounted return",
