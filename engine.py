@@ -6,7 +6,7 @@ that follow highway-env's code line by line. Every function below names the high
 function it mirrors. Nothing here is new behaviour: where highway-env has a quirk (an order-
 dependent update, a rotation by +angle where -angle was meant), the quirk is copied, because the
 point is that a policy trained here meets the same world in env.py. tests/test_engine.py and
-`python bench.py parity` step both simulators side by side with the same actions and compare
+`python -m tools.bench parity` step both simulators side by side with the same actions and compare
 every observation, reward, crash, arrival, communication mask and episode end.
 
 Usage::
@@ -798,6 +798,26 @@ def simulate(LP, LI, RI, NODE_OUT, P, S, I, road_steps, actions, cav_slot, runni
 # env.py: LiDAR, observations, rewards, arrival, episode end.
 # --------------------------------------------------------------------------------------------
 @njit(**JIT)
+def sector(corner_angle, center_angle, angle, cells, ego_frame):
+    """First and last ray (start, end) of the angular sector of an obstacle's 4 corner angles (env._covered_rays):
+    ego_frame: the whole sector around the centre direction; else LidarObservation's quirk across +-pi."""
+    if ego_frame:
+        lo_spread, hi_spread = np.inf, -np.inf
+        for k in range(4):
+            spread = wrap_to_pi(corner_angle[k] - center_angle)
+            lo_spread, hi_spread = min(lo_spread, spread), max(hi_spread, spread)
+        start = int(np.floor((center_angle + lo_spread) / angle)) % cells
+        end = int(np.floor((center_angle + hi_spread) / angle)) % cells
+    else:
+        min_angle, max_angle = corner_angle.min(), corner_angle.max()
+        if min_angle < -np.pi / 2 and max_angle > np.pi / 2:
+            min_angle, max_angle = max_angle, min_angle + 2 * np.pi
+        start = int(np.floor(min_angle / angle)) % cells
+        end = int(np.floor(max_angle / angle)) % cells
+    return start, end
+
+
+@njit(**JIT)
 def lidar(S, I, b, observer, ego_frame, out):
     """env.lidar_scan for one observer (all present solid obstacles but itself), into out (C, 2):
     [distance, relative speed along the ray], unnormalised. ego_frame: rays from the observer's
@@ -843,19 +863,7 @@ def lidar(S, I, b, observer, ego_frame, out):
             corner_x[k] = hc * lx + -hs * ly + px
             corner_y[k] = hs * lx + hc * ly + py
             corner_angle[k] = np.arctan2(corner_y[k] - oy, corner_x[k] - ox) + angle / 2
-        if ego_frame:
-            lo_spread, hi_spread = np.inf, -np.inf
-            for k in range(4):
-                spread = wrap_to_pi(corner_angle[k] - center_angle)
-                lo_spread, hi_spread = min(lo_spread, spread), max(hi_spread, spread)
-            start = int(np.floor((center_angle + lo_spread) / angle)) % cells
-            end = int(np.floor((center_angle + hi_spread) / angle)) % cells
-        else:
-            min_angle, max_angle = corner_angle.min(), corner_angle.max()
-            if min_angle < -np.pi / 2 and max_angle > np.pi / 2:
-                min_angle, max_angle = max_angle, min_angle + 2 * np.pi
-            start = int(np.floor(min_angle / angle)) % cells
-            end = int(np.floor(max_angle / angle)) % cells
+        start, end = sector(corner_angle, center_angle, angle, cells, ego_frame)
         # utils.distance_to_rect for each ray of the sector
         ux, uy = corner_x[1] - corner_x[0], corner_y[1] - corner_y[0]
         norm = np.sqrt(ux * ux + uy * uy)
@@ -1768,7 +1776,7 @@ class Divergence:
 def compare_episode(scenario: str, seed: int, policy, engine: "BatchedScenario | None" = None,
                     obs_tolerance: float = 1e-5, reward_tolerance: float = 1e-9, on_step=None, **overrides):
     """Play one episode of env.py (seed) and of the engine, started from a copy of env.py's
-    reset state, with the actions a policy chooses on env.py (policies.py's interface:
+    reset state, with the actions a policy chooses on env.py (rules.py's reference-policy interface:
     `policy.reset(env, seed)`, `policy.act(env) -> {agent: action}`); compare
     every step's observations (within obs_tolerance), rewards, acting agents, terminations,
     truncations, crashes, comm_mask and the final episode metrics. Also checks that the engine's
@@ -1918,7 +1926,7 @@ class EngineParallelEnv:
     """One engine env behind env.py's PettingZoo ParallelEnv interface (make_env's): reset(seed),
     step({agent: action}) with the same observations, rewards, flags, infos, comm_mask,
     active_mask and episode_metrics as env.py, so code written for env.py (evaluate.run_episode,
-    evaluate.py, policies.py) runs on the engine unchanged. `core` is a mirror() of the state in
+    evaluate.py, rules.py) runs on the engine unchanged. `core` is a mirror() of the state in
     highway-env objects (rules.py's privileged policies read it); rendering needs env.make_env."""
 
     metadata = {"name": "intnet_cav_engine_v0", "render_modes": [], "is_parallelizable": True}

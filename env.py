@@ -206,6 +206,88 @@ def _interval_distance(min_a, max_a, min_b, max_b):
     return np.where(min_a < min_b, min_b - max_a, min_a - max_b)
 
 
+def _obstacle_corners(position: np.ndarray, heading: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
+    """Corners of each obstacle (highway-env's utils.rect_corners): (K,M,2), (K,M) x 3 -> (K,M,4,2)."""
+    half_l, half_w = length / 2, width / 2
+    local = np.stack(
+        [
+            np.stack([-half_l, -half_w], -1),
+            np.stack([-half_l, +half_w], -1),
+            np.stack([+half_l, +half_w], -1),
+            np.stack([+half_l, -half_w], -1),
+        ],
+        axis=-2,
+    )  # (K,M,4,2)
+    c, s = np.cos(heading)[..., None], np.sin(heading)[..., None]
+    return np.stack(
+        [c * local[..., 0] + -s * local[..., 1], s * local[..., 0] + c * local[..., 1]], -1
+    ) + position[..., None, :]  # (K,M,4,2)
+
+
+def _covered_rays(corner_offset: np.ndarray, center_angle: np.ndarray, angle: float, cells: int,
+                  highway_env_sector: bool) -> np.ndarray:
+    """Rays that highway-env tests against each obstacle: the angular sector of its corners.
+
+    corner_offset (K,M,4,2): corners relative to the observer; center_angle (K,M) -> covered (K,M,C) bool.
+    highway_env_sector: lidar_scan's docstring."""
+    corner_angle = np.arctan2(corner_offset[..., 1], corner_offset[..., 0]) + angle / 2
+    k = np.arange(cells)[None, None, :]
+    if highway_env_sector:
+        min_angle, max_angle = corner_angle.min(-1), corner_angle.max(-1)
+        wraps = (min_angle < -np.pi / 2) & (max_angle > np.pi / 2)  # sector across +-pi
+        min_angle, max_angle = (
+            np.where(wraps, max_angle, min_angle),
+            np.where(wraps, min_angle + 2 * np.pi, max_angle),
+        )
+        start = np.floor(min_angle / angle).astype(int) % cells
+        end = np.floor(max_angle / angle).astype(int) % cells
+        covered = np.where(
+            (start < end)[..., None],
+            (k >= start[..., None]) & (k <= end[..., None]),
+            (k >= start[..., None]) | (k <= end[..., None]),  # wraps around ray 0 (or all rays)
+        )  # (K,M,C)
+    else:
+        spread = _wrap_to_pi(corner_angle - center_angle[..., None])  # corners around the centre
+        start = np.floor((center_angle + spread.min(-1)) / angle).astype(int) % cells
+        end = np.floor((center_angle + spread.max(-1)) / angle).astype(int) % cells
+        covered = (k - start[..., None]) % cells <= ((end - start) % cells)[..., None]
+    return covered
+
+
+def _ray_rectangle_distance(origin: np.ndarray, direction: np.ndarray, corners: np.ndarray,
+                            maximum_range: float) -> np.ndarray:
+    """Segment/rectangle intersection for every (observer, obstacle, ray) (highway-env's
+    utils.distance_to_rect): origin (K,2), direction (C,2), corners (K,M,4,2) -> distance (K,M,C), inf on a miss."""
+    o = origin[:, None, :]  # (K,1,2)
+    q = o[:, None, :, :] + maximum_range * direction[None, None, :, :]  # (K,1,C,2) ray ends
+    qr = q - o[:, None, :, :]
+    a, b, d = corners[..., 0, :], corners[..., 1, :], corners[..., 3, :]  # (K,M,2)
+    u, v = b - a, d - a
+    u = u / np.linalg.norm(u, axis=-1, keepdims=True)
+    v = v / np.linalg.norm(v, axis=-1, keepdims=True)
+    u_, v_ = u[:, :, None, :], v[:, :, None, :]
+    rqu = qr[..., 0] * u_[..., 0] + qr[..., 1] * u_[..., 1]  # (K,M,C)
+    rqv = qr[..., 0] * v_[..., 0] + qr[..., 1] * v_[..., 1]
+    ar = (a - origin[:, None, :])[:, :, None, :]
+    br = (b - origin[:, None, :])[:, :, None, :]
+    dr = (d - origin[:, None, :])[:, :, None, :]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        i1a = (ar[..., 0] * u_[..., 0] + ar[..., 1] * u_[..., 1]) / rqu
+        i1b = (br[..., 0] * u_[..., 0] + br[..., 1] * u_[..., 1]) / rqu
+        i2a = (ar[..., 0] * v_[..., 0] + ar[..., 1] * v_[..., 1]) / rqv
+        i2b = (dr[..., 0] * v_[..., 0] + dr[..., 1] * v_[..., 1]) / rqv
+        lo1, hi1 = np.where(rqu >= 0, i1a, i1b), np.where(rqu >= 0, i1b, i1a)
+        lo2, hi2 = np.where(rqv >= 0, i2a, i2b), np.where(rqv >= 0, i2b, i2a)
+        hit = (
+            (_interval_distance(lo1, hi1, lo2, hi2) <= 0)
+            & (_interval_distance(0.0, 1.0, lo1, hi1) <= 0)
+            & (_interval_distance(0.0, 1.0, lo2, hi2) <= 0)
+        )
+        entry = np.where(lo2 > lo1, lo2, lo1)  # Python's max(lo1, lo2)
+        ray_distance = np.where(hit, entry * np.linalg.norm(qr, axis=-1), np.inf)
+    return ray_distance
+
+
 def lidar_scan(
     origin: np.ndarray,
     origin_velocity: np.ndarray,
@@ -252,73 +334,12 @@ def lidar_scan(
     center_angle = np.arctan2(offset[..., 1], offset[..., 0]) + angle / 2
     center_index = np.floor(center_angle / angle).astype(int) % cells  # (K,M)
 
-    # Corners of each obstacle (highway-env's utils.rect_corners).
-    half_l, half_w = obstacle_length / 2, obstacle_width / 2
-    local = np.stack(
-        [
-            np.stack([-half_l, -half_w], -1),
-            np.stack([-half_l, +half_w], -1),
-            np.stack([+half_l, +half_w], -1),
-            np.stack([+half_l, -half_w], -1),
-        ],
-        axis=-2,
-    )  # (K,M,4,2)
-    c, s = np.cos(obstacle_heading)[..., None], np.sin(obstacle_heading)[..., None]
-    corners = np.stack(
-        [c * local[..., 0] + -s * local[..., 1], s * local[..., 0] + c * local[..., 1]], -1
-    ) + obstacle_position[..., None, :]  # (K,M,4,2)
-
-    # Rays that highway-env tests against each obstacle: the angular sector of its corners.
-    corner_offset = corners - o[:, :, None, :]
-    corner_angle = np.arctan2(corner_offset[..., 1], corner_offset[..., 0]) + angle / 2
+    corners = _obstacle_corners(obstacle_position, obstacle_heading, obstacle_length, obstacle_width)  # (K,M,4,2)
     k = rays[None, None, :]
-    if highway_env_sector:
-        min_angle, max_angle = corner_angle.min(-1), corner_angle.max(-1)
-        wraps = (min_angle < -np.pi / 2) & (max_angle > np.pi / 2)  # sector across +-pi
-        min_angle, max_angle = (
-            np.where(wraps, max_angle, min_angle),
-            np.where(wraps, min_angle + 2 * np.pi, max_angle),
-        )
-        start = np.floor(min_angle / angle).astype(int) % cells
-        end = np.floor(max_angle / angle).astype(int) % cells
-        covered = np.where(
-            (start < end)[..., None],
-            (k >= start[..., None]) & (k <= end[..., None]),
-            (k >= start[..., None]) | (k <= end[..., None]),  # wraps around ray 0 (or all rays)
-        )  # (K,M,C)
-    else:
-        spread = _wrap_to_pi(corner_angle - center_angle[..., None])  # corners around the centre
-        start = np.floor((center_angle + spread.min(-1)) / angle).astype(int) % cells
-        end = np.floor((center_angle + spread.max(-1)) / angle).astype(int) % cells
-        covered = (k - start[..., None]) % cells <= ((end - start) % cells)[..., None]
+    covered = _covered_rays(corners - o[:, :, None, :], center_angle, angle, cells, highway_env_sector)  # (K,M,C)
 
     # Segment/rectangle intersection for every (observer, obstacle, ray) (utils.distance_to_rect).
-    q = o[:, None, :, :] + maximum_range * direction[None, None, :, :]  # (K,1,C,2) ray ends
-    qr = q - o[:, None, :, :]
-    a, b, d = corners[..., 0, :], corners[..., 1, :], corners[..., 3, :]  # (K,M,2)
-    u, v = b - a, d - a
-    u = u / np.linalg.norm(u, axis=-1, keepdims=True)
-    v = v / np.linalg.norm(v, axis=-1, keepdims=True)
-    u_, v_ = u[:, :, None, :], v[:, :, None, :]
-    rqu = qr[..., 0] * u_[..., 0] + qr[..., 1] * u_[..., 1]  # (K,M,C)
-    rqv = qr[..., 0] * v_[..., 0] + qr[..., 1] * v_[..., 1]
-    ar = (a - origin[:, None, :])[:, :, None, :]
-    br = (b - origin[:, None, :])[:, :, None, :]
-    dr = (d - origin[:, None, :])[:, :, None, :]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        i1a = (ar[..., 0] * u_[..., 0] + ar[..., 1] * u_[..., 1]) / rqu
-        i1b = (br[..., 0] * u_[..., 0] + br[..., 1] * u_[..., 1]) / rqu
-        i2a = (ar[..., 0] * v_[..., 0] + ar[..., 1] * v_[..., 1]) / rqv
-        i2b = (dr[..., 0] * v_[..., 0] + dr[..., 1] * v_[..., 1]) / rqv
-        lo1, hi1 = np.where(rqu >= 0, i1a, i1b), np.where(rqu >= 0, i1b, i1a)
-        lo2, hi2 = np.where(rqv >= 0, i2a, i2b), np.where(rqv >= 0, i2b, i2a)
-        hit = (
-            (_interval_distance(lo1, hi1, lo2, hi2) <= 0)
-            & (_interval_distance(0.0, 1.0, lo1, hi1) <= 0)
-            & (_interval_distance(0.0, 1.0, lo2, hi2) <= 0)
-        )
-        entry = np.where(lo2 > lo1, lo2, lo1)  # Python's max(lo1, lo2)
-        ray_distance = np.where(hit, entry * np.linalg.norm(qr, axis=-1), np.inf)
+    ray_distance = _ray_rectangle_distance(origin, direction, corners, maximum_range)  # (K,M,C)
 
     # Candidate distances per (observer, obstacle, ray): the ray hits in the covered sector, and
     # highway-env's extra "centre" reading (centre distance - width / 2) on the centre ray.

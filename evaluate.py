@@ -116,7 +116,7 @@ class Args:
     one under an --eval channel); its evaluations are cached apart). Rendering uses env.py"""
     references: bool = True
     """skip the reference policies (each constant action, uniform random and the privileged rule of rules.py,
-    as policies.make_policy builds them): neither evaluate them nor read their caches (by default they are played on the same test seeds
+    as rules.make_policy builds them): neither evaluate them nor read their caches (by default they are played on the same test seeds
     for the scenarios and CAV counts of the evaluated runs, cached under --results/reference, and printed beside
     every run and in the tables). Faster, but the tables, runs.md and the plots then have no reference rows, no
     best-constant floor, no † verdicts and no constant twins, and --channel-sweep no floor; --method still
@@ -193,10 +193,10 @@ def parse_args(argv=None) -> Args:
         Args, description=__doc__.split("\n")[0],
         epilog=f"Evaluation episode i uses env seed {train.EVAL_SEED_OFFSET} + i; training env seeds are below 10**9.")
     args = Args(**vars(parser.parse_args(argv)))
-    import policies
+    import rules
 
-    if args.method is not None and args.method not in policies.policy_names():
-        parser.error(f"--method {args.method!r} is not a reference policy; valid: {', '.join(policies.policy_names())}")
+    if args.method is not None and args.method not in rules.policy_names():
+        parser.error(f"--method {args.method!r} is not a reference policy; valid: {', '.join(rules.policy_names())}")
     if args.env_version not in train.ENV_VERSIONS:
         parser.error(f"--env-version must be one of {', '.join(train.ENV_VERSIONS)}, got {args.env_version!r}")
     if args.backend not in train.BACKENDS:
@@ -642,7 +642,7 @@ def checkpoint_digest(path: str) -> str:
 
 def cache_matches(cached: dict, digest: str) -> bool:
     """Whether a cached evaluation (an eval_*.json) was computed from the checkpoint with this digest,
-    in this EVAL_FORMAT; sweep.py's --collect uses it to leave stale caches behind."""
+    in this EVAL_FORMAT; tools.sweep's --collect uses it to leave stale caches behind."""
     return cached.get("checkpoint_sha256") == digest and cached.get("format") == EVAL_FORMAT
 
 
@@ -813,23 +813,23 @@ _reference_envs: dict = {}  # per worker process: (scenario, n_cavs, version, ba
 
 def reference_episode(task: tuple) -> dict:
     """Worker task (scenario, n_cavs, version, policy name, episode index, backend) -> recorded episode."""
-    import policies
+    import rules
 
     scenario, n, version, name, i, backend = task
     key = (scenario, n, version, backend)
     base, n_hdvs = train.parse_scenario_label(scenario)  # e.g. intersection-hdv0: a run's --n-hdvs variant
     if key not in _reference_envs:
         _reference_envs[key] = train.make_env(base, n_cavs=n, version=version, backend=backend, n_hdvs=n_hdvs)
-    return play_reference_episode(_reference_envs[key], policies.make_policy(name, base), i)
+    return play_reference_episode(_reference_envs[key], rules.make_policy(name, base), i)
 
 
 def source_fingerprint(backend: str = "highway-env", folder: Optional[str] = None) -> str:
     """Hash of the files that define the scenarios and the reference policies (cache key): env.py,
-    policies.py and rules.py, and engine.py too for the engine's evaluations (an edit of the engine
+    and rules.py, and engine.py too for the engine's evaluations (an edit of the engine
     makes them stale; env.py's stay valid). `folder`: where the files are (default: this file's)."""
     here = folder or os.path.dirname(os.path.abspath(__file__))
     digest = hashlib.sha256()
-    for name in ("env.py", "policies.py", "rules.py") + (("engine.py",) if backend == "engine" else ()):
+    for name in ("env.py", "rules.py") + (("engine.py",) if backend == "engine" else ()):
         with open(os.path.join(here, name), "rb") as fh:
             digest.update(fh.read())
     return digest.hexdigest()[:16]
@@ -843,7 +843,7 @@ def reference_cache(results: str, scenario: str, n: int, name: str, args: Args) 
 
 def cached_reference(scenario: str, n: int, name: str, args: Args, fingerprint: str) -> Optional[dict]:
     """A reference evaluation cached under --results, else in the committed results/reference/ (read only),
-    if it was made from today's env.py, policies.py and rules.py; None otherwise (or with --force)."""
+    if it was made from today's env.py and rules.py; None otherwise (or with --force)."""
     if args.force:
         return None
     for folder in dict.fromkeys([args.results, COMMITTED_RESULTS]):
@@ -864,7 +864,7 @@ def ignore_sigint() -> None:
 def evaluate_references(wanted: list[tuple[str, int, str]], args: Args) -> dict:
     """Reference policies on the args.episodes test episodes of each (scenario, CAV count, policy)
     in `wanted`, in one worker pool with a progress bar; each is cached under <results>/reference/ as
-    soon as its episodes are played (a Ctrl-C keeps those), keyed by the sources of env.py, policies.py
+    soon as its episodes are played (a Ctrl-C keeps those), keyed by the sources of env.py
     and rules.py (and engine.py on the engine). -> {(scenario, n): {policy: result}}"""
     from tqdm import tqdm
 
@@ -1207,7 +1207,7 @@ def budget_note(runs: list[dict]) -> str:
 
 REFERENCE_LABEL = {"rule": "*rule (privileged)*", "random": "*random*", **{
     f"constant:{a}": f"*always {a}*" for a in train.ACTION_NAMES}}
-REFERENCE_NOTE = ("rows/columns in italics are reference policies of policies.py on the same test seeds (no "
+REFERENCE_NOTE = ("rows/columns in italics are reference policies of rules.py on the same test seeds (no "
                   "training): the privileged rule policy reads the simulator's state (a ceiling), random and the "
                   "constant actions read nothing (floors)")
 
@@ -2141,10 +2141,10 @@ def channel_sweep(runs: list[dict], args: Args) -> list[str]:
         print("--channel-sweep: no run with a checkpoint selected", file=sys.stderr)
         return []
     # the best constant action of each scenario on the same seeds: what a policy without inputs reaches
-    import policies
+    import rules
 
     cells = sorted({(r["scenario"], r["n_agents"]) for r in rows})
-    references = evaluate_references([(sc, n, name) for sc, n in cells for name in policies.policy_names()
+    references = evaluate_references([(sc, n, name) for sc, n in cells for name in rules.policy_names()
                                       if name.startswith("constant:")], args) if args.references else {}
     floors = {cell: best_constant(refs) for cell, refs in references.items()}
     elapsed = time.time() - start
@@ -2300,13 +2300,13 @@ def evaluate_main(args: Args) -> int:
     version_runs = [r for r in runs if run_key(r)["env_version"] == args.env_version and run_key(r)["train_channel"] == "none"]
     references = {}
     if args.references and not args.plots_only:  # --plots-only stays cheap: its curves go without the lines
-        import policies
+        import rules
 
         # the references of the scenarios and CAV counts of the runs evaluated, no others
         cells = sorted({(run_key(r)["scenario"], run_key(r)["n_agents"]) for r in runs
                         if run_key(r)["env_version"] == args.env_version})
-        wanted = [(sc, n, name) for sc, n in cells for name in policies.policy_names()
-                  if name != "rule" or train.parse_scenario_label(sc)[0] in policies.rule_policies()]
+        wanted = [(sc, n, name) for sc, n in cells for name in rules.policy_names()
+                  if name != "rule" or train.parse_scenario_label(sc)[0] in rules.rule_policies()]
         references = evaluate_references(wanted, args)
     written = plot_learning_curves(version_runs, args, references)
     if not args.plots_only:

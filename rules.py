@@ -1,9 +1,18 @@
-"""Privileged rule-based policies, one per scenario: the "ceiling" rows of every table.
+"""Reference policies: the floors and ceilings of every table.
+
+A learned policy only means something next to policies that ignore their inputs (floors) and a
+policy that reads the simulator's state (a ceiling). This file holds them all:
+
+  ConstantPolicy     always the same meta-action ("constant:SLOWER", ...)      floor
+  RandomPolicy       uniform over the 5 meta-actions ("random")                floor
+  HighwayRule, MergeRule, IntersectionRule  privileged, one per scenario ("rule")  ceiling
+
+Privileged rule-based policies, one per scenario: the "ceiling" rows of every table.
 
 A rule reads the whole simulator state through `env.core` (every vehicle's position, speed, lane,
 target lane and route), which no learned agent sees; it is what a careful driver with perfect
 knowledge of the traffic would do, and what a student compares a learned policy with. Each has
-the interface of policies.py:
+the interface of every reference policy (make_policy at the end of this file):
     policy.reset(env, seed)   once per episode, after env.reset
     policy.act(env) -> {agent: action} for every agent in env.agents
 and is run by `python evaluate.py --method rule --scenario S` (or as the rule row of the tables).
@@ -40,7 +49,10 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import MDPVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
-from actions import ACTIONS
+ACTIONS = {"LANE_LEFT": 0, "IDLE": 1, "LANE_RIGHT": 2, "FASTER": 3, "SLOWER": 4}
+"""action name -> index of highway-env's DiscreteMetaAction (env.py: 0 lane left, 1 idle, 2 lane right,
+3 faster, 4 slower): the one table that env.py's agents act with and that train.py and evaluate.py name them by."""
+ACTION_NAMES = {v: k for k, v in ACTIONS.items()}
 
 LEFT, IDLE, RIGHT = ACTIONS["LANE_LEFT"], ACTIONS["IDLE"], ACTIONS["LANE_RIGHT"]
 FASTER, SLOWER = ACTIONS["FASTER"], ACTIONS["SLOWER"]
@@ -736,3 +748,60 @@ class IntersectionRule:
                 out.append({"xy": xy, "heading": heading, "present": xs < route.length - 1.0,
                             "ignore": behind_of or None})
         return out
+
+
+# ----------------------------------------------------------------------------------------------
+# The floors (a constant action, a random one) and the one factory evaluate.py plays them all by
+#     policy.reset(env, seed)   once per episode, after env.reset (seeds its own randomness)
+#     policy.act(env) -> {agent: action} for every agent in env.agents
+# ----------------------------------------------------------------------------------------------
+class ConstantPolicy:
+    """The same meta-action for every CAV at every step (a floor: it reads nothing)."""
+
+    def __init__(self, action: str):
+        if action not in ACTIONS:
+            raise ValueError(f"unknown action {action!r}; valid: {sorted(ACTIONS)}")
+        self.action = ACTIONS[action]
+        self.name = f"constant:{action}"
+
+    def reset(self, env, seed: int) -> None:
+        pass
+
+    def act(self, env) -> dict:
+        return {a: self.action for a in env.agents}
+
+
+class RandomPolicy:
+    """Uniformly random meta-actions, drawn from the episode's own seed (a floor)."""
+
+    name = "random"
+
+    def reset(self, env, seed: int) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def act(self, env) -> dict:
+        return {a: int(self.rng.integers(len(ACTIONS))) for a in env.agents}
+
+
+def rule_policies() -> dict[str, type]:
+    """scenario -> its privileged rule policy class."""
+    return {"highway": HighwayRule, "intersection": IntersectionRule, "merge": MergeRule, "highway-far": HighwayRule}
+
+
+def policy_names() -> list[str]:
+    """Every valid --method name of a reference policy."""
+    return [f"constant:{a}" for a in ACTIONS] + ["random", "rule"]
+
+
+def make_policy(name: str, scenario: str):
+    """'constant:<ACTION>', 'random' or 'rule' -> a policy for `scenario`."""
+    if name.startswith("constant:"):
+        return ConstantPolicy(name.split(":", 1)[1])
+    if name == "random":
+        return RandomPolicy()
+    if name == "rule":
+        by_scenario = rule_policies()
+        if scenario not in by_scenario:
+            raise ValueError(f"no rule policy for scenario {scenario!r}; have: {sorted(by_scenario)}")
+        return by_scenario[scenario]()
+    raise ValueError(f"unknown reference policy {name!r}; valid: {policy_names()}")

@@ -61,7 +61,7 @@ from typing import Optional
 import numpy as np
 import torch
 
-from actions import ACTIONS
+from rules import ACTIONS
 
 METHODS = {
     # --method -> (module, class). The training loop below never looks at the method name again.
@@ -83,7 +83,7 @@ ENV_VERSIONS = ("v2", "v1")  # env.VERSIONS (not imported here: env.py pulls in 
 OBSERVATIONS = ("paper", "target-speed", "speed-scaled", "target-speed+speed-scaled")  # engine.OBSERVATIONS
 EVAL_SEED_OFFSET = 10**9
 """Evaluation episode i uses env seed EVAL_SEED_OFFSET + i; training env seeds are < 10**9."""
-ACTION_NAMES = tuple(ACTIONS)  # env.py's meta-actions 0..4, in index order (actions.ACTIONS)
+ACTION_NAMES = tuple(ACTIONS)  # env.py's meta-actions 0..4, in index order (rules.ACTIONS)
 ACTION_SHARE_FIELDS = [f"share_{a}" for a in ACTION_NAMES]
 """progress.csv / runs.csv: fraction of active agent-steps taking each action (a constant policy shows as 1.0)."""
 BACKENDS = ("engine", "highway-env")  # engine.BACKENDS (not imported here: keeps --help light)
@@ -209,7 +209,7 @@ class Args:
     about 1.1x faster on 2 threads than on 1; the engine itself uses one core)"""
     compile: bool = False
     """torch.compile the model's forward whatever the method (the default already compiles IntNet's and
-    MAGIC's, COMPILED_BY_DEFAULT; the other models have nothing to fuse: bench.py compile)"""
+    MAGIC's, COMPILED_BY_DEFAULT; the other models have nothing to fuse: python -m tools.bench compile)"""
     eager: bool = False
     """never torch.compile: run the model eagerly (bit for bit as any eager run of the same seed and code; a
     compiled run differs from it by float rounding). --compile and --eager are per process, not saved"""
@@ -238,7 +238,7 @@ class Args:
 @functools.lru_cache(maxsize=None)
 def _field_docs(cls) -> dict[str, str]:
     """The docstring written under each dataclass field (read from the source, as tyro does).
-    Cached: reading and parsing the source is most of a parse_args call (sweep.py makes one per run)."""
+    Cached: reading and parsing the source is most of a parse_args call (tools/sweep.py makes one per run)."""
     import ast
     import inspect
     import textwrap
@@ -877,7 +877,7 @@ RESUME_ONLY = ("optimizer", "rng")
 def policy_checkpoint(ckpt: dict) -> dict:
     """A checkpoint without RESUME_ONLY (the optimiser's and the RNGs' state): about half the file, the same
     policy, config and counters, so it evaluates exactly as the full one. Run folders take this form
-    (sweep.py --slim), as the committed bandwidth runs are; train.py --resume refuses it in one line (resolve_resume)."""
+    (tools/sweep.py --slim), as the committed bandwidth runs are; train.py --resume refuses it in one line (resolve_resume)."""
     return {**{k: v for k, v in ckpt.items() if k not in RESUME_ONLY}, "policy_only": True}
 
 
@@ -961,7 +961,7 @@ def discounted_team_return(episode: dict, gamma: float) -> float:
 
 
 def throughput(progress_csv: str, skip_updates: int = 1) -> dict:
-    """Training throughput of a run from its progress.csv (for bench.py and docs/benchmarks.md).
+    """Training throughput of a run from its progress.csv (for tools/bench.py and docs/benchmarks.md).
 
     Skips the first `skip_updates` updates (they include start-up and numba's first compilation).
     env_steps_per_s: env steps / wall time (collection, learning, logging, checkpoints all in);

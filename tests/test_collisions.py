@@ -1,4 +1,4 @@
-"""collisions.py: each crash of a test episode told apart (CAV-CAV or CAV-HDV) from highway-env's flags."""
+"""tools/collisions.py: each crash of a test episode told apart (CAV-CAV or CAV-HDV) from highway-env's flags."""
 
 import csv
 import subprocess
@@ -11,9 +11,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import collisions  # noqa: E402
+from tools import collisions  # noqa: E402
 import evaluate  # noqa: E402
-import policies  # noqa: E402
+import rules  # noqa: E402
 import train  # noqa: E402
 
 
@@ -42,7 +42,7 @@ def test_always_faster_crashes_cavs_into_each_other_and_the_kinds_add_up():
     env = train.make_env("intersection")
 
     def act(e, i):
-        return evaluate.play_reference_episode(e, policies.make_policy("constant:FASTER", "intersection"), i)["metrics"]
+        return evaluate.play_reference_episode(e, rules.make_policy("constant:FASTER", "intersection"), i)["metrics"]
 
     records = collisions.play(env, act, range(6))
     row = collisions.summarise("constant:FASTER", records, 4)
@@ -62,7 +62,7 @@ def test_the_rule_without_the_human_drivers_turns_reserves_every_exit_they_may_t
     their own routes; and it still drives the first test seed home."""
     env = train.make_env("intersection")
     env.reset(seed=train.eval_seeds(0)[0])
-    known, blind = policies.make_policy("rule", "intersection"), collisions.reference_policy("rule-hdv-turns-unknown")
+    known, blind = rules.make_policy("rule", "intersection"), collisions.reference_policy("rule-hdv-turns-unknown")
     known.reset(env, 0)
     blind.reset(env, 0)
     hdvs = [v for v in env.core.road.vehicles if all(v is not c for c in env.core.controlled_vehicles)]
@@ -81,7 +81,7 @@ def test_the_rule_without_the_human_drivers_turns_reserves_every_exit_they_may_t
 
 
 def test_a_run_trained_without_human_drivers_is_scored_beside_references_without_them(tmp_path):
-    """collisions.py without --n-hdvs plays each run, and the floors and rules beside it, with the human drivers
+    """tools.collisions without --n-hdvs plays each run, and the floors and rules beside it, with the human drivers
     the run trained with: a `--n-hdvs 0` run's reference rows have none on the road, and so does the run."""
     runs = tmp_path / "runs"
     result = subprocess.run([sys.executable, "train.py", "--scenario", "intersection", "--method", "nocomm", "--n-hdvs", "0",

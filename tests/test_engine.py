@@ -1,6 +1,6 @@
 """engine.py against env.py (the reference): same reset, same steps, same everything.
 
-The full check (200+ episodes per scenario and policy) is `python bench.py parity`; these tests are
+The full check (200+ episodes per scenario and policy) is `python -m tools.bench parity`; these tests are
 its fast subset. Each one plays env.py and the engine side by side with the same actions
 (engine.compare_episode) and asserts that not a single step differs: observations within 1e-5,
 rewards within 1e-9, the same acting agents, terminations, truncations, crashes, comm masks and
@@ -14,7 +14,7 @@ import pytest
 
 import engine as E
 import env as reference
-import policies
+import rules
 
 SCENARIOS = ["highway", "intersection", "merge"]
 
@@ -22,7 +22,7 @@ SCENARIOS = ["highway", "intersection", "merge"]
 def play(scenario, seeds, policy_name, **overrides):
     """compare_episode over seeds; returns (steps, divergences, what the engine went through)."""
     engine = E.BatchedScenario(scenario, 1, **overrides)
-    policy = policies.make_policy(policy_name, scenario)
+    policy = rules.make_policy(policy_name, scenario)
     seen = dict(lane_change=False, yielding=False, collided=False, arrived=False)
 
     def on_step(eng):
@@ -98,7 +98,7 @@ def test_a_broken_engine_is_caught():
     """The comparison can fail: an engine whose HDVs keep a different time headway diverges."""
     engine = E.BatchedScenario("highway", 1)
     engine.P[E.P_TIME_WANTED] += 0.5
-    policy = policies.make_policy("constant:SLOWER", "highway")
+    policy = rules.make_policy("constant:SLOWER", "highway")
     found = [E.compare_episode("highway", seed, policy, engine=engine)[1] for seed in range(3)]
     assert any(d is not None and d.what in ("obs", "reward") for d in found)
 
@@ -151,7 +151,7 @@ def test_rule_policies_run_on_the_engine(scenario):
     for seed in (7, 8):
         played = []
         for env in (on_env, on_engine):
-            policy = policies.make_policy("rule", scenario)
+            policy = rules.make_policy("rule", scenario)
             env.reset(seed=seed)
             policy.reset(env, seed)
             actions = []

@@ -640,7 +640,7 @@ def test_a_slimmed_run_evaluates_as_before_from_its_re_keyed_cache_and_refuses_t
     """sweep.slim_run: the checkpoint loses the optimiser and RNG state only, so the slim file evaluates to
     exactly the cached result (which it re-keys instead of evaluating again); --resume refuses it in one line."""
     import shutil
-    import sweep
+    from tools import sweep
 
     run_dir = tmp_path / "intersection__intnet__0"
     shutil.copytree(runs_dir / "intersection__intnet__0", run_dir)
@@ -690,7 +690,7 @@ def test_batched_test_episodes_are_the_episodes_played_one_by_one(method):
 
 def test_reference_caches_are_keyed_by_the_simulator_that_played_them(tmp_path):
     """A cached reference evaluation is reused only while the sources that played it are unchanged: env.py,
-    policies.py and rules.py for both backends, and engine.py for the engine's. The committed env.py caches
+    rules.py for both backends, and engine.py for the engine's. The committed env.py caches
     (results/reference) carry today's key, so a fresh clone reuses them."""
     import glob
     import shutil
@@ -698,7 +698,7 @@ def test_reference_caches_are_keyed_by_the_simulator_that_played_them(tmp_path):
     committed = [json.loads(open(p).read())["source"] for p in glob.glob(os.path.join(evaluate.COMMITTED_RESULTS, "reference", "*.json"))]
     assert committed and set(committed) == {evaluate.source_fingerprint("highway-env")}
     here = os.path.dirname(os.path.abspath(evaluate.__file__))
-    for name in ("env.py", "policies.py", "rules.py", "engine.py"):
+    for name in ("env.py", "rules.py", "engine.py"):
         shutil.copy(os.path.join(here, name), tmp_path / name)
     keys = {}
     for edited in (None, "engine.py", "rules.py"):

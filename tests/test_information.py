@@ -1,4 +1,4 @@
-"""information.py: the intersection rule with its information cut down (who a CAV yields to, what it predicts)."""
+"""tools/information.py: the intersection rule with its information cut down (who a CAV yields to, what it predicts)."""
 
 import sys
 from pathlib import Path
@@ -10,7 +10,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import env as env_module  # noqa: E402
-import information  # noqa: E402
+from tools import information  # noqa: E402
 
 
 def started(policy_class, n_cavs=4, seed=1_000_000_000):

@@ -1,4 +1,4 @@
-"""sweep.py: which runs each table needs, and that a sweep starts, skips and resumes real runs.
+"""tools/sweep.py: which runs each table needs, and that a sweep starts, skips and resumes real runs.
 
 The real sweeps use tiny budgets (intersection episodes, 2 streams, 10 env steps per update).
 """
@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import evaluate  # noqa: E402
-import sweep  # noqa: E402
+from tools import sweep  # noqa: E402
 import train  # noqa: E402
 
 TINY = "--batch-size 10 --streams 2 --no-tensorboard"
@@ -70,8 +70,8 @@ def test_compile_goes_on_every_command_and_not_into_the_folder_name(tmp_path):
 
 
 def sweep_cmd(*flags):
-    """`python sweep.py FLAGS` as a subprocess (the Ray test: Ray in a process of its own)."""
-    return subprocess.run([sys.executable, "sweep.py", *flags], cwd=ROOT, capture_output=True, text=True, timeout=400)
+    """`python -m tools.sweep FLAGS` as a subprocess (the Ray test: Ray in a process of its own)."""
+    return subprocess.run([sys.executable, "-m", "tools.sweep", *flags], cwd=ROOT, capture_output=True, text=True, timeout=400)
 
 
 @pytest.fixture

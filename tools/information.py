@@ -30,8 +30,8 @@ no table of the paper: how much of the rule's 96-100% arrival is its shared plan
 routes, and how much a CAV can do with what its own sensors show. They are not upper bounds on a learner:
 a learner could do better with its information than this one fixed convention does.
 
-    python information.py --n-agents 4,8 --n-hdvs 0                 # -> runs/information/information.md
-    python information.py --n-agents 2,4,6,8,10 --n-hdvs 0 --results results/information
+    python -m tools.information --n-agents 4,8 --n-hdvs 0                 # -> runs/information/information.md
+    python -m tools.information --n-agents 2,4,6,8,10 --n-hdvs 0 --results results/information
 
 Writes <results>/information[_hdv<N>].md and .csv: per policy and CAV count the arrival, collision and timeout
 rates, the discounted team return (gamma 0.9, evaluate.py's) and the CAV-CAV crashes by roads and turns
@@ -48,14 +48,18 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Optional
 
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository root
+if ROOT not in sys.path:  # `python tools/information.py` works as well as `python -m tools.information`
+    sys.path.insert(0, ROOT)
+
 import numpy as np
 
-import collisions
 import env as env_module
 import evaluate
 import rules
 import train
-from actions import ACTIONS
+from tools import collisions
+from rules import ACTIONS
 
 
 class DecentralisedRule(rules.IntersectionRule):
@@ -243,7 +247,7 @@ def markdown(rows: list[dict], args: Args) -> str:
               "as evaluate.py's.",
               "- CAV-CAV pairs: crashes of exactly two CAVs, by how their approach roads meet and their planned turns "
               "(collisions.classify).",
-              f"- `python information.py --n-agents {args.n_agents} --n-hdvs {args.n_hdvs} --policies {args.policies} "
+              f"- `python -m tools.information --n-agents {args.n_agents} --n-hdvs {args.n_hdvs} --policies {args.policies} "
               f"--modes {args.modes} --episodes {args.episodes} --first-episode {args.first_episode}`"]
     return "\n".join(lines) + "\n"
 

@@ -1,16 +1,16 @@
 """Benchmarks: throughput figures and ratios against a baseline run in the same process.
 
-    python bench.py env     # env steps/s: this project's env vs stock highway-env + LidarObservation
-    python bench.py lidar   # one LiDAR pass: vectorised vs highway-env's LidarObservation, same state
-    python bench.py model   # IntNet forward+backward agent-steps/s on a 200-step rollout batch
-    python bench.py gemm    # float32 matrix-product GFLOP/s of one thread, at the shapes of IntNet's step
-    python bench.py train   # training env steps/s (learning included), engine vs highway-env backend
-    python bench.py compile # train.py --compile vs eager (--variants: inductor's options), IntNet, from one checkpoint
-    python bench.py split   # ms per lockstep step: forward, engine, update; --variants as compile (REV:NAME too)
-    python bench.py profile # where a training update's time goes (cProfile: collect, forward's parts, backward)
-    python bench.py engine  # engine.py vs env.py env steps/s per core, random actions, B = 256
-    python bench.py parity  # engine.py vs env.py step by step: 200 episodes per scenario and policy
-    python bench.py evaluate  # test episodes/s of committed runs: env.py one by one vs one engine batch
+    python -m tools.bench env     # env steps/s: this project's env vs stock highway-env + LidarObservation
+    python -m tools.bench lidar   # one LiDAR pass: vectorised vs highway-env's LidarObservation, same state
+    python -m tools.bench model   # IntNet forward+backward agent-steps/s on a 200-step rollout batch
+    python -m tools.bench gemm    # float32 matrix-product GFLOP/s of one thread, at the shapes of IntNet's step
+    python -m tools.bench train   # training env steps/s (learning included), engine vs highway-env backend
+    python -m tools.bench compile # train.py --compile vs eager (--variants: inductor's options), IntNet, from one checkpoint
+    python -m tools.bench split   # ms per lockstep step: forward, engine, update; --variants as compile (REV:NAME too)
+    python -m tools.bench profile # where a training update's time goes (cProfile: collect, forward's parts, backward)
+    python -m tools.bench engine  # engine.py vs env.py env steps/s per core, random actions, B = 256
+    python -m tools.bench parity  # engine.py vs env.py step by step: 200 episodes per scenario and policy
+    python -m tools.bench evaluate  # test episodes/s of committed runs: env.py one by one vs one engine batch
 
 Machines are shared and noisy: each figure is the median of several repeats, and only ratios
 measured in one run should be compared. These are benchmarks, not tests.
@@ -19,9 +19,14 @@ measured in one run should be compared. These are benchmarks, not tests.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository root
+if ROOT not in sys.path:  # `python tools/bench.py` works as well as `python -m tools.bench`
+    sys.path.insert(0, ROOT)
 
 import numpy as np
 
@@ -260,7 +265,7 @@ COMPILE_VARIANTS = {
     "compile+autotune": (["--compile"], {"TORCHINDUCTOR_MAX_AUTOTUNE": "1",
                                          "TORCHINDUCTOR_MAX_AUTOTUNE_GEMM_BACKENDS": "CPP,ATEN"}),
 }
-"""variants of `bench.py compile --variants`: how train.py runs, not what it computes (same equations)"""
+"""variants of `python -m tools.bench compile --variants`: how train.py runs, not what it computes (same equations)"""
 
 
 def bench_compile(episodes: int, scenario: str = "merge", method: str = "intnet", warm: int = 500,
@@ -292,7 +297,7 @@ def bench_compile(episodes: int, scenario: str = "merge", method: str = "intnet"
 
     unknown = [v for v in variants if v.rpartition(":")[2] not in COMPILE_VARIANTS]
     if unknown:
-        raise SystemExit(f"bench.py compile: unknown variant(s) {', '.join(unknown)}; valid: {', '.join(COMPILE_VARIANTS)}, "
+        raise SystemExit(f"tools.bench compile: unknown variant(s) {', '.join(unknown)}; valid: {', '.join(COMPILE_VARIANTS)}, "
                          f"each optionally as REV:NAME (a git revision's train.py)")
     base = [sys.executable, "train.py", "--learner-threads", "1", "--no-tensorboard"]
     print(f"train.py --scenario {scenario} --method {method}: {', '.join(variants)}; {episodes} episodes each, "
@@ -322,7 +327,7 @@ def bench_compile(episodes: int, scenario: str = "merge", method: str = "intnet"
             first_s = float(rows[0]["collect_s"]) + float(rows[0]["learn_s"])
             rest = rows[1:]
             if not rest:
-                raise SystemExit(f"bench.py compile: {name} played a single update; raise --episodes")
+                raise SystemExit(f"tools.bench compile: {name} played a single update; raise --episodes")
             stats = train.throughput(f"{folder}/progress.csv", skip_updates=warm_updates + 1)
             rates[name] = statistics.median(float(r["env_steps_per_s"]) for r in rest)
             collect = statistics.median(float(r["collect_s"]) for r in rest)
@@ -417,7 +422,7 @@ def bench_parity(episodes: int, scenarios=None, policy_names=None) -> None:
     """engine.compare_episode over `episodes` seeds per scenario and policy: env.py and the engine
     stepped side by side with the same actions; every divergent episode is listed with its cause."""
     import engine
-    import policies
+    import rules
     from env import SCENARIOS
 
     scenarios = scenarios or list(SCENARIOS)
@@ -428,7 +433,7 @@ def bench_parity(episodes: int, scenarios=None, policy_names=None) -> None:
     for scenario in scenarios:
         batched = engine.BatchedScenario(scenario, 1)
         for name in policy_names:
-            policy = policies.make_policy(name, scenario)
+            policy = rules.make_policy(name, scenario)
             steps, divergences = 0, []
             for seed in range(episodes):
                 n, divergence, _ = engine.compare_episode(scenario, seed, policy, engine=batched)
@@ -503,7 +508,7 @@ def _unpack_revision(rev: str, folder: str) -> str:
     import os
     import subprocess
 
-    here = os.path.dirname(os.path.abspath(__file__))
+    here = ROOT
     target = os.path.join(folder, f"code-{rev}")
     os.makedirs(target)
     archive = subprocess.run(["git", "-C", here, "archive", rev], check=True, capture_output=True).stdout
@@ -515,7 +520,7 @@ def _variant_code(variants, folder: str) -> dict:
     """{revision: folder of its files} for the REV:NAME variants ('' = this checkout), each unpacked once."""
     import os
 
-    code = {"": os.path.dirname(os.path.abspath(__file__))}
+    code = {"": ROOT}
     for variant in variants:
         rev = variant.rpartition(":")[0]
         if rev not in code:
@@ -590,7 +595,6 @@ def bench_split(episodes: int, scenario: str, method: str, variants, repeats: in
     import subprocess
     import tempfile
 
-    here = os.path.abspath(__file__)
     print(f"train.py --scenario {scenario} --method {method}, {episodes} episodes after a 300-episode start, "
           f"1 torch thread; ms per lockstep step (median of {repeats})")
     print(f"{'variant':<24}{'forward':>9}{'engine':>8}{'other':>7}{'collect':>9}{'update':>8}{'total':>8}{'ratio':>7}")
@@ -601,9 +605,9 @@ def bench_split(episodes: int, scenario: str, method: str, variants, repeats: in
             for v in variants:
                 rev, _, how = v.rpartition(":")
                 flags, env_vars = _variant_flags(code[rev], how)
-                out = subprocess.run([sys.executable, here, "split", "--code", code[rev], "--scenario", scenario,
+                out = subprocess.run([sys.executable, "-m", "tools.bench", "split", "--code", code[rev], "--scenario", scenario,
                                       "--method", method, "--episodes", str(episodes), "--train-flags=" + " ".join(flags)],
-                                     check=True, capture_output=True, text=True, env={**os.environ, **env_vars})
+                                     check=True, capture_output=True, text=True, env={**os.environ, **env_vars}, cwd=ROOT)
                 line = [ln for ln in out.stdout.splitlines() if ln.startswith("SPLIT")][-1].split()
                 steps, (collect, forward, engine, learn) = int(line[1]), map(float, line[3:])
                 results[v].append([1e3 * x / steps for x in (forward, engine, collect - forward - engine, collect, learn,

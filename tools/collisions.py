@@ -17,8 +17,8 @@ straight / right), both read from the finished episode's own entry and exit road
 diagnostic rule, `RuleHDVTurnsUnknown`: the rule without the human drivers' planned exits, which no CAV
 can read (how much of the rule's clean record is knowing where a human driver will turn?).
 
-    python collisions.py --runs results/budget/runs --only 'intersection__intnet*'
-    python collisions.py --runs results/nocomm_500k/runs --episodes 100 --first-episode 1000
+    python -m tools.collisions --runs results/budget/runs --only 'intersection__intnet*'
+    python -m tools.collisions --runs results/nocomm_500k/runs --episodes 100 --first-episode 1000
 
 Writes <results>/collisions.md and .csv (collisions_hdv<N>.* with --n-hdvs; default results: collisions/ inside the first --runs
 folder, like evaluate.py's default, so the committed results are never overwritten).
@@ -32,6 +32,10 @@ import sys
 from collections import Counter
 from dataclasses import dataclass
 from typing import Optional
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository root
+if ROOT not in sys.path:  # `python tools/collisions.py` works as well as `python -m tools.collisions`
+    sys.path.insert(0, ROOT)
 
 import numpy as np
 import torch
@@ -136,10 +140,10 @@ class RuleHDVTurnsUnknown(rules.IntersectionRule):
 
 
 def reference_policy(name: str):
-    """A policy of REFERENCES: policies.make_policy's, or the diagnostic rule of this file."""
-    import policies
+    """A policy of REFERENCES: rules.make_policy's, or the diagnostic rule of this file."""
+    import rules
 
-    return RuleHDVTurnsUnknown() if name == RuleHDVTurnsUnknown.name else policies.make_policy(name, "intersection")
+    return RuleHDVTurnsUnknown() if name == RuleHDVTurnsUnknown.name else rules.make_policy(name, "intersection")
 
 
 def road_relation(road_i: int, road_j: int) -> str:
@@ -228,7 +232,7 @@ def markdown(rows: list[dict], args: Args) -> str:
               "The two add up to the collision rate (checked episode by episode).",
               "- CAV-CAV pairs: crashes of exactly two CAVs, by how their approach roads meet (CAV k enters on road "
               "k mod 4) and their planned turns.",
-              f"- `python collisions.py --runs {args.runs}" + (f" --only '{args.only}'" if args.only else "")
+              f"- `python -m tools.collisions --runs {args.runs}" + (f" --only '{args.only}'" if args.only else "")
               + f" --episodes {args.episodes} --first-episode {args.first_episode}" + (" --greedy" if args.greedy else "")
               + (f" --n-hdvs {args.n_hdvs}" if args.n_hdvs is not None else "") + "`"]
     return "\n".join(lines) + "\n"

@@ -1,14 +1,14 @@
 """All the training runs of one of the paper's tables (or figures) in one command, resumable.
 
-    python sweep.py table1                      # Table I + Figs. 4-5: 5 methods x 4 scenario columns x 3 seeds
-    python sweep.py table2 --episodes 20000     # Table II + Fig. 6b: IntNet and IC3Net, 2..10 CAVs
-    python sweep.py table3                      # Table III: IntNet with and without the scheduler
-    python sweep.py fig8                        # Fig. 8: IntNet on the merge, H = 1..6
-    python sweep.py all --dry-run               # print every train.py command and what it would do
-    python sweep.py table1 --address auto       # fan the runs out over a running Ray cluster
-    python sweep.py table1 --only 'intersection__*,merge__*'   # some runs (globs on folder names), glob by glob
-    python sweep.py table1 table3                # several tables, in this order (shared runs once)
-    python sweep.py coordination --seeds 0 --episodes 30000 --out runs/coordination   # docs/coordination.md
+    python -m tools.sweep table1                      # Table I + Figs. 4-5: 5 methods x 4 scenario columns x 3 seeds
+    python -m tools.sweep table2 --episodes 20000     # Table II + Fig. 6b: IntNet and IC3Net, 2..10 CAVs
+    python -m tools.sweep table3                      # Table III: IntNet with and without the scheduler
+    python -m tools.sweep fig8                        # Fig. 8: IntNet on the merge, H = 1..6
+    python -m tools.sweep all --dry-run               # print every train.py command and what it would do
+    python -m tools.sweep table1 --address auto       # fan the runs out over a running Ray cluster
+    python -m tools.sweep table1 --only 'intersection__*,merge__*'   # some runs (globs on folder names), glob by glob
+    python -m tools.sweep table1 table3                # several tables, in this order (shared runs once)
+    python -m tools.sweep coordination --seeds 0 --episodes 30000 --out runs/coordination   # docs/coordination.md
 
 Each run is one `python train.py ...` process, the exact command docs/reproducing.md gives for that table,
 with `--learner-threads 1` (one core per run). A run whose folder already holds a checkpoint is
@@ -57,7 +57,11 @@ import time
 from typing import Optional
 from dataclasses import dataclass
 
-HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # the repository root
+if ROOT not in sys.path:  # `python tools/sweep.py` works as well as `python -m tools.sweep`
+    sys.path.insert(0, ROOT)
+
+HERE = ROOT
 METHODS = ("nocomm", "ic3net", "commnet", "magic", "intnet")  # Table I's row order
 TABLE1_SCENARIOS = ("highway", "intersection", "merge", "highway-far")  # highway-far: this project's extra column
 TABLE2_CAVS = (2, 4, 6, 8, 10)
