@@ -18,9 +18,9 @@ Choices (one line each; docs/baselines.md lists them):
     rounds, GAT encoder for the scheduler, normalised attention, message decoder. Self loops are always on
     (Eq. 5; pp_hard learns them instead), and its lrate 3e-4 / detach_gap 10 are not used (Table V, full BPTT).
   - A V2V channel (channel.py, cfg.channel_*, off by default) sits between each method's graph and what reads
-    the messages (CommNet/IC3Net's mean, MAGIC's GATs): the same drops and ages for every method; No-Comm
-    sends nothing (0 bytes) and has no channel. out.adjacency stays the graph that was sent, out.delivered
-    the links that arrived.
+    the messages (CommNet/IC3Net's mean, MAGIC's GATs): the same drops and ages for every method, through the
+    step's `link` as in IntNet; No-Comm sends nothing (0 bytes) and has no channel. out.adjacency stays the
+    graph that was sent, out.delivered the links that arrived. Random draws come from a learner.Draws (replay).
   - Rewards follow the reference defaults: CommNet team (IC3Net code mean_ratio 1), IC3Net individual
     (--ic3net sets mean_ratio 0), MAGIC individual (its main.py default mean_ratio 0), No-Comm team (as IntNet,
     so that only communication differs).
@@ -35,6 +35,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 import channel
+import learner
 from intnet import (  # the shared pieces: one encoder, one GAT, one scheduler, one set of helpers
     CommScheduler,
     GATLayer,
@@ -44,9 +45,7 @@ from intnet import (  # the shared pieces: one encoder, one GAT, one scheduler, 
     StepOutput,
     comm_range_graph,
     gat_attention,  # noqa: F401  (re-exported: MAGIC's GATLayers run this very function)
-    link_usage,
     masked_mean_messages,
-    replayed,
     sample_categorical,
 )
 
@@ -86,11 +85,12 @@ class NoComm(nn.Module):
 
     def forward(self, obs: Tensor, state: dict, comm_mask: Tensor, active: Tensor,
                 draws: Optional[dict] = None, greedy: bool = False):
+        rng = learner.Draws(draws, greedy)                      # fresh or replayed draws
         h, c = self.encoder(obs, state["h"], state["c"])
         logits, value = self.heads(h)
-        action, log_prob, entropy, probs = sample_categorical(logits, replayed(draws, "action"), greedy)
+        action, log_prob, entropy, probs = sample_categorical(logits, rng)
         out = StepOutput(action=action, log_prob=log_prob, entropy=entropy, probs=probs, value=value,
-                         adjacency=[], draws={"action": action})
+                         adjacency=[], draws=rng.taken)
         return out, {"h": h, "c": c}
 
 
@@ -117,7 +117,7 @@ class CommNet(nn.Module):
         self.heads = PolicyValueHeads(D, n_actions)
         # C_k of CommNet; no bias, so an agent that hears nobody gets exactly enc(o_i) as input
         self.comm_maps = nn.ModuleList(nn.Linear(D, D, bias=False) for _ in range(self.cfg.comm_passes))
-        self.channel = channel.make_channel(self.cfg, channel.payload_parts(self.payload_layout()))
+        self.channel = channel.make_channel(self.cfg, self.payload_layout())
 
     def payload_layout(self) -> list:
         """What one agent sends per step: its hidden state in each pass (channel.py)."""
@@ -126,11 +126,11 @@ class CommNet(nn.Module):
     def initial_state(self, batch_size: int, n_agents: int) -> dict:
         return {**_lstm_state(batch_size, n_agents, self.cfg.enc_hid_size), **self.channel.initial_state(batch_size, n_agents)}
 
-    def _communicate(self, obs: Tensor, h: Tensor, c: Tensor, graph: Tensor, relay: Optional[channel.Relay] = None):
+    def _communicate(self, obs: Tensor, h: Tensor, c: Tensor, graph: Tensor, link: channel.Link = channel.INSTANT):
         """K passes of CommNet over `graph` (B, N, N), the delivered graph with a channel: the new (h, c)."""
         x = self.encoder.embed(obs)
         for k, comm_map in enumerate(self.comm_maps, start=1):  # loop over passes, not agents
-            sent = channel.value(relay, f"pass{k}_message", h)  # h_j as the links deliver it (d steps old)
+            sent = link.value(f"pass{k}_message", h)            # h_j as the links deliver it (d steps old)
             received = masked_mean_messages(sent, graph)       # (B, N, D): mean of the others' h_j
             h, c = self.encoder.recur(x + comm_map(received), h, c)
         return h, c
@@ -138,15 +138,16 @@ class CommNet(nn.Module):
     def forward(self, obs: Tensor, state: dict, comm_mask: Tensor, active: Tensor,
                 draws: Optional[dict] = None, greedy: bool = False):
         graph = comm_range_graph(comm_mask, active)
-        relay = self.channel.begin(state, active, draws)       # V2V channel (None when off)
-        delivered = channel.deliver(relay, graph)
-        h, c = self._communicate(obs, state["h"], state["c"], delivered, relay)
+        rng = learner.Draws(draws, greedy)                      # fresh or replayed draws
+        link = self.channel.begin(state, active, rng.recorded)  # V2V channel (channel.INSTANT when off)
+        delivered = link.deliver(graph)
+        h, c = self._communicate(obs, state["h"], state["c"], delivered, link)
         logits, value = self.heads(h)
-        action, log_prob, entropy, probs = sample_categorical(logits, replayed(draws, "action"), greedy)
-        new_state, new_draws = channel.finish(relay, {"h": h, "c": c}, {"action": action})
+        action, log_prob, entropy, probs = sample_categorical(logits, rng)
+        new_state, new_draws = link.finish({"h": h, "c": c}, rng.taken)
         out = StepOutput(action=action, log_prob=log_prob, entropy=entropy, probs=probs, value=value,
                          adjacency=[graph] * len(self.comm_maps), draws=new_draws,
-                         delivered=None if relay is None else [delivered] * len(self.comm_maps))
+                         delivered=link.delivered([delivered] * len(self.comm_maps)))
         return out, new_state
 
 
@@ -177,17 +178,17 @@ class IC3Net(CommNet):
                 draws: Optional[dict] = None, greedy: bool = False):
         open_gate = state["gate"].to(torch.float32)            # chosen at t-1, used now
         graph = comm_range_graph(comm_mask, active) * open_gate[..., :, None] * open_gate[..., None, :]
-        relay = self.channel.begin(state, active, draws)       # V2V channel (None when off)
-        delivered = channel.deliver(relay, graph)
-        h, c = self._communicate(obs, state["h"], state["c"], delivered, relay)
+        rng = learner.Draws(draws, greedy)                      # fresh or replayed draws
+        link = self.channel.begin(state, active, rng.recorded)  # V2V channel (channel.INSTANT when off)
+        delivered = link.deliver(graph)
+        h, c = self._communicate(obs, state["h"], state["c"], delivered, link)
         logits, value = self.heads(h)
-        action, log_prob, entropy, probs = sample_categorical(logits, replayed(draws, "action"), greedy)
-        gate, gate_log_prob, gate_entropy, _ = sample_categorical(
-            self.gate_head(h), replayed(draws, "gate"), greedy)
-        new_state, new_draws = channel.finish(relay, {"h": h, "c": c, "gate": gate}, {"action": action, "gate": gate})
+        action, log_prob, entropy, probs = sample_categorical(logits, rng)
+        gate, gate_log_prob, gate_entropy, _ = sample_categorical(self.gate_head(h), rng, key="gate")
+        new_state, new_draws = link.finish({"h": h, "c": c, "gate": gate}, rng.taken)
         out = StepOutput(action=action, log_prob=log_prob + gate_log_prob, entropy=entropy + gate_entropy,
                          probs=probs, value=value, adjacency=[graph] * len(self.comm_maps), draws=new_draws,
-                         delivered=None if relay is None else [delivered] * len(self.comm_maps))
+                         delivered=link.delivered([delivered] * len(self.comm_maps)))
         return out, new_state
 
 
@@ -221,7 +222,7 @@ class MAGIC(nn.Module):
         self.round2 = GATLayer(cfg.gat_num_heads * cfg.gat_hid_size, D, cfg.gat_num_heads_out, average=True)
         self.message_decoder = nn.Linear(D, D)
         self.heads = PolicyValueHeads(2 * D, n_actions)
-        self.channel = channel.make_channel(cfg, channel.payload_parts(self.payload_layout()))
+        self.channel = channel.make_channel(cfg, self.payload_layout())
 
     def payload_layout(self) -> list:
         """What one agent sends per step: its message (round 1) and its round-1 output (round 2) (channel.py)."""
@@ -235,22 +236,22 @@ class MAGIC(nn.Module):
                 draws: Optional[dict] = None, greedy: bool = False):
         active = torch.as_tensor(active, dtype=torch.bool)
         allowed = comm_range_graph(comm_mask, active)
+        rng = learner.Draws(draws, greedy)                      # fresh or replayed draws
         h, c = self.encoder(obs, state["h"], state["c"])
         if self.scheduler is not None:
-            (graph,), new_draws = self.scheduler(h, allowed, draws, greedy)
-            usage = link_usage([graph], allowed)               # for the price on links (--comm-cost)
+            (graph,), _ = self.scheduler(h, allowed, rng)
+            usage = channel.link_usage([graph], allowed)       # for a price on links (channel.py)
         else:  # MAGIC's first_graph_complete, restricted to what is in range
-            graph, new_draws, usage = allowed, {}, None
-        relay = self.channel.begin(state, active, draws)       # V2V channel (None when off)
-        delivered = channel.deliver(relay, graph)
-        comm = F.elu(self.round1(h, delivered, channel.senders(relay, {"message": h}))[0])
-        comm = self.round2(comm, delivered, channel.senders(relay, {"round1_out": comm}))[0]
+            graph, usage = allowed, None
+        link = self.channel.begin(state, active, rng.recorded)  # V2V channel (channel.INSTANT when off)
+        delivered = link.deliver(graph)
+        comm = F.elu(link.attend(self.round1, {"message": h}, delivered)[0])
+        comm = link.attend(self.round2, {"round1_out": comm}, delivered)[0]
         comm = self.message_decoder(comm) * active[..., None].to(comm.dtype)  # nothing reaches inactive agents
         logits, value = self.heads(torch.cat([h, comm], dim=-1))
-        action, log_prob, entropy, probs = sample_categorical(logits, replayed(draws, "action"), greedy)
-        new_draws["action"] = action
-        new_state, new_draws = channel.finish(relay, {"h": h, "c": c}, new_draws)
+        action, log_prob, entropy, probs = sample_categorical(logits, rng)
+        new_state, new_draws = link.finish({"h": h, "c": c}, rng.taken)
         out = StepOutput(action=action, log_prob=log_prob, entropy=entropy, probs=probs, value=value,
                          adjacency=[graph.detach(), graph.detach()], draws=new_draws, link_usage=usage,
-                         delivered=None if relay is None else [delivered.detach(), delivered.detach()])
+                         delivered=link.delivered([delivered, delivered]))
         return out, new_state

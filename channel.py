@@ -1,12 +1,15 @@
-"""A V2V channel between the schedulers' graphs and the readers of messages: packet loss, delay, bytes.
+"""Beyond the paper, between the communication graphs and the readers of messages: a V2V channel (packet
+loss, delay) and what communication costs (bytes on the air, a price on links).
 
 The paper assumes that every scheduled message arrives at once and names communication delay and
 packet loss as future work (§V). This module puts one channel model between the communication
 graph (the scheduler's, or the comm-range graph of CommNet/IC3Net) and what reads the messages
-(the GATs of IntNet and MAGIC, the mean of CommNet and IC3Net), the same for every method:
+(the GATs of IntNet and MAGIC, the mean of CommNet and IC3Net), the same for every method. A model
+meets it through one object per step, its `link` (Channel.begin): the Relay below, or INSTANT, the
+paper's instant delivery, when the channel is off.
 
     delivered[i, j] = graph[i, j] * up[i, j] * sent_before[j]        (Relay.deliver)
-    content on j -> i at step t = what j put on the air at step t - d  (Relay.value / Relay.senders)
+    content on j -> i at step t = what j put on the air at step t - d  (Relay.value / Relay.attend)
 
   up (B, N, N)       the channel lets link j -> i through at this step: 1 - drop. Drops are drawn
                      per directed link and step, independently ("independent") or from a
@@ -17,7 +20,7 @@ graph (the scheduler's, or the comm-range graph of CommNet/IC3Net) and what read
                      content of step t - d, for every round of the step (IntNet's two rounds and
                      the rounds of its imagined steps, MAGIC's two, each CommNet/IC3Net pass).
 
-Modelling choices (docs/channel.md lists them too):
+Modelling choices (docs/extensions.md, "The V2V channel", lists them too):
   1. The graph of step t decides which links are read at t (scheduled, in range, both agents
      active at t); the channel decides which of them arrive and how old their content is. So the
      range and activity masks of step t always apply, a drop never adds a link, and a stale
@@ -52,16 +55,23 @@ Modelling choices (docs/channel.md lists them too):
      were sent). IC3Net's gate costs nothing on air: a closed gate is silence.
   8. The channel is off by default (loss 0, delay 0): then it holds no state, draws nothing and
      every method runs its original code path, bit for bit.
+  9. A price on bandwidth (intnet.py choice 18; off by default: train.py --comm-cost LAMBDA,
+     communication_price): LAMBDA x (links used / links possible) per step, averaged over the rollout,
+     added to the loss and passed to the schedulers' logits by the same straight-through estimator the
+     policy loss uses (link_usage). It is the graph density Table III reports, so LAMBDA is the price of
+     the whole graph in units of the loss, and 0 is the paper, whose loss has no such term (nor has
+     MAGIC's). --comm-target RHO makes LAMBDA the Lagrange multiplier of "density <= RHO" instead.
 
 Shapes: B episodes, N agents, F payload floats, d delay (steps).
 """
 
 from __future__ import annotations
 
-from typing import Optional
+from typing import Optional, Union
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 
 CHANNEL_MODELS = ("independent", "gilbert")
@@ -98,14 +108,52 @@ def channel_label(loss: float, delay: int, model: str = "independent", burst_len
     return label
 
 
+# ----------------------------------------------------------------------------------------------
+# A model's link at one step: the paper's instant delivery, or the channel's Relay
+# ----------------------------------------------------------------------------------------------
+def node_features(parts: dict) -> Tensor:
+    """A GAT round's node features (B, N, F): its payload parts side by side (one part is itself)."""
+    values = list(parts.values())
+    return values[0] if len(values) == 1 else torch.cat(values, dim=-1)
+
+
+class Instant:
+    """The paper's channel: every scheduled message arrives at once (what Channel.begin gives when off).
+
+    The same methods as Relay, each the identity, so a model runs its paper code path unchanged:
+      deliver(graph) -> graph; value(key, x) -> x; attend(layer, parts, graph) -> layer(features, graph)
+      (Eq. 5 as written); finish(state, draws) -> (state, draws); delivered(graphs) -> None.
+    """
+
+    def deliver(self, graph: Tensor) -> Tensor:
+        return graph
+
+    def value(self, key: str, x: Tensor) -> Tensor:
+        return x
+
+    def attend(self, layer, parts: dict, graph: Tensor):
+        return layer(node_features(parts), graph)
+
+    def finish(self, state: dict, draws: dict) -> tuple[dict, dict]:
+        return state, draws
+
+    def delivered(self, graphs: list) -> None:
+        return None
+
+
+INSTANT = Instant()
+
+
 class Relay:
     """The channel at one step: which links arrive, and the d-steps-old content of each payload part.
 
     Made by Channel.begin for one forward call; the model asks it for
-      deliver(graph)        graph * up * sent_before, (B, N, N) (the graph itself when nothing can drop)
-      value(key, x)         x (B, N, F) as the senders put it on the air d steps ago (x itself at d = 0)
-      senders(parts, ...)   the concatenated old node features for a GAT round, or None at d = 0
-    and then hands state() and draws back with its own.
+      deliver(graph)             graph * up * sent_before, (B, N, N) (the graph itself when nothing can drop)
+      value(key, x)              x (B, N, F) as the senders put it on the air d steps ago (x itself at d = 0)
+      attend(layer, parts, graph) a GAT round whose links carry the senders' old payload parts
+    and then for finish(state, draws): the model's state and draws with the channel's own added.
+    A part named None in `parts` is not on the air (it carries no information, e.g. IntNet's empty
+    intention slot at imagined steps): it is read as it is.
     """
 
     def __init__(self, channel: "Channel", state: dict, active: Tensor, draws: Optional[dict]):
@@ -143,14 +191,25 @@ class Relay:
             self._new_state[f"channel_sent_{key}"] = torch.cat([ring[:, 1:], x[:, None]], dim=1)
         return self._values[key]
 
-    def senders(self, parts: dict, constant: Optional[Tensor] = None) -> Optional[Tensor]:
-        """Old node features of a GAT round: cat of value(key, x) over `parts` (+ `constant`, a part
-        that carries no information, e.g. IntNet's empty intention slot at imagined steps); None at
-        d = 0, so the GAT runs its original code (senders = receivers' current features)."""
+    def senders(self, parts: dict) -> Optional[Tensor]:
+        """Old node features of a GAT round: cat of value(key, x) over `parts` (a part named None as it
+        is); None at d = 0, so the GAT runs its original code (senders = receivers' current features)."""
         if not self.aged:
             return None
-        old = [self.value(key, x) for key, x in parts.items()]
-        return torch.cat(old + ([constant] if constant is not None else []), dim=-1)
+        return torch.cat([x if key is None else self.value(key, x) for key, x in parts.items()], dim=-1)
+
+    def attend(self, layer, parts: dict, graph: Tensor):
+        """One GAT round of `layer` (an intnet.GATLayer: W, a, combine_heads) on node features cat(parts)
+        over the delivered `graph`: Eq. (5) as written at d = 0, else each link j -> i carries j's
+        parts of d steps ago and i's self loop its current ones (choice 3, delayed_gat_attention).
+        -> (out (B, N, F_out), alpha (B, K, N, N)), as layer(features, graph)."""
+        old = self.senders(parts)
+        x = node_features(parts)
+        if old is None:
+            return layer(x, graph)
+        old = old.unsqueeze(-3)                                # a head axis, as GATLayer.forward inserts
+        heads, alpha = delayed_gat_attention(x.unsqueeze(-3), layer.W, layer.a, graph.unsqueeze(-3), old)
+        return layer.combine_heads(heads), alpha
 
     def state(self) -> dict:
         """The channel's entries of the model's new state (rings, Gilbert-Elliott states)."""
@@ -159,7 +218,49 @@ class Relay:
             raise RuntimeError(f"channel payload parts not sent this step: {missing}")
         return {**{k: v for k, v in self._state.items() if k.startswith("channel_")}, **self._new_state}
 
+    def finish(self, state: dict, draws: dict) -> tuple[dict, dict]:
+        """The model's new state and draws with the channel's entries (state(), draws["channel_u"]) added."""
+        return {**state, **self.state()}, {**draws, **self.draws}
 
+    def delivered(self, graphs: list) -> list:
+        """The links that arrived in each round, detached (StepOutput.delivered)."""
+        return [g.detach() for g in graphs]
+
+
+Link = Union[Instant, Relay]
+"""What a model's forward call sends its messages through (Channel.begin)."""
+
+
+def delayed_gat_attention(h: Tensor, W: Tensor, a: Tensor, adj: Tensor, senders: Tensor):
+    """Eq. (5) (intnet.gat_attention) when every link j -> i carries j's node features of d steps ago (choice 3):
+
+        e_ij = LeakyReLU_0.2(a^T [W h_i || W s_j]) on a link,  e_ii = LeakyReLU_0.2(a^T [W h_i || W h_i])
+        h'_i = sum_{j in N(i)} alpha_ij W s_j + alpha_ii W h_i
+
+    with alpha the softmax over N(i) u {i} of intnet.neighbourhood_softmax (intnet.py choices 12, 13).
+    h (..., N, F_in) the receivers' current features, senders s (..., N, F_in) what the links carry (h of d
+    steps ago); W, a, adj as gat_attention -> h_prime (..., N, F_out), alpha (..., N, N). With s = h it is
+    gat_attention up to float rounding.
+    """
+    from intnet import neighbourhood_softmax, project  # Eq. (5)'s pieces (here: intnet.py imports this module)
+
+    Wh = project(h, W)                                        # (..., N, F_out)
+    f_out = W.shape[-1]
+    a_recv, a_send = a[..., None, :f_out], a[..., None, f_out:]
+    score_recv = (Wh * a_recv).sum(-1, keepdim=True)          # (..., N, 1)
+    score_send = (Wh * a_send).sum(-1, keepdim=True)          # (..., N, 1): the self loop's sender, i itself
+    eye = torch.eye(h.shape[-2], dtype=torch.bool, device=h.device)
+    Ws = project(senders, W)                                  # what the links carry: W s_j
+    e_links = F.leaky_relu(score_recv + (Ws * a_send).sum(-1, keepdim=True).transpose(-1, -2), negative_slope=0.2)
+    e = torch.where(eye, F.leaky_relu(score_recv + score_send, negative_slope=0.2), e_links)
+    alpha = neighbourhood_softmax(e, adj)
+    self_weight = alpha.diagonal(dim1=-2, dim2=-1)[..., None]   # (..., N, 1): alpha_ii
+    return alpha.masked_fill(eye, 0.0) @ Ws + self_weight * Wh, alpha
+
+
+# ----------------------------------------------------------------------------------------------
+# The channel of one model
+# ----------------------------------------------------------------------------------------------
 class Channel:
     """Packet loss p and delay d on every link, for one model (choices 1-8 above).
 
@@ -215,42 +316,22 @@ class Channel:
             new_state["channel_fresh"] = torch.zeros_like(state["channel_fresh"])
         return (~lost).float(), draws, new_state
 
-    def begin(self, state: dict, active: Tensor, draws: Optional[dict] = None) -> Optional[Relay]:
-        """The Relay of this step, or None when the channel is off (the model then runs unchanged)."""
+    def begin(self, state: dict, active: Tensor, draws: Optional[dict] = None) -> Link:
+        """The model's link of this step: INSTANT when the channel is off (the model then runs its paper
+        code path unchanged), else this step's Relay. draws: a recorded step's draws, to replay its drops."""
         if not self.on:
-            return None
+            return INSTANT
         return Relay(self, state, torch.as_tensor(active, dtype=torch.bool), draws)
 
 
-def make_channel(cfg, parts: dict) -> Channel:
-    """The channel a model's config (intnet.IntNetConfig channel_* fields) asks for."""
-    return Channel(cfg.channel_loss, cfg.channel_delay, cfg.channel_model, cfg.channel_burst_length, parts)
-
-
-def deliver(relay: Optional[Relay], graph: Tensor) -> Tensor:
-    """relay.deliver(graph), or the graph itself without a channel."""
-    return graph if relay is None else relay.deliver(graph)
-
-
-def value(relay: Optional[Relay], key: str, x: Tensor) -> Tensor:
-    """relay.value(key, x), or x itself without a channel."""
-    return x if relay is None else relay.value(key, x)
-
-
-def senders(relay: Optional[Relay], parts: dict, constant: Optional[Tensor] = None) -> Optional[Tensor]:
-    """relay.senders(parts, constant), or None (current features) without a channel."""
-    return None if relay is None else relay.senders(parts, constant)
-
-
-def finish(relay: Optional[Relay], state: dict, draws: dict) -> tuple[dict, dict]:
-    """Add the channel's new state entries and draws to the model's (unchanged without a channel)."""
-    if relay is None:
-        return state, draws
-    return {**state, **relay.state()}, {**draws, **relay.draws}
+def make_channel(cfg, layout: list) -> Channel:
+    """The channel a model's config (intnet.IntNetConfig channel_* fields) asks for, for its payload_layout."""
+    return Channel(cfg.channel_loss, cfg.channel_delay, cfg.channel_model, cfg.channel_burst_length,
+                   payload_parts(layout))
 
 
 # ----------------------------------------------------------------------------------------------
-# Bytes (choice 7)
+# What communication costs: bytes (choice 7) and a price on links (choice 9)
 # ----------------------------------------------------------------------------------------------
 def payload_parts(layout: list) -> dict:
     """{part key: floats} of a model's payload_layout [(round name, adjacency index, {part: floats})]."""
@@ -282,3 +363,23 @@ def payload_table(layouts: dict) -> str:
             lines.append(f"| {method} | {name} | {text} | {BYTES_PER_FLOAT * sum(parts.values())} |")
         lines.append(f"| {method} | **per agent per step** | | **{bytes_per_agent_step(layout)}** |")
     return "\n".join(lines)
+
+
+def link_usage(graphs: list, allowed: Tensor) -> Tensor:
+    """Links used and links possible of one step's learned graphs: (B, 2) = [sum_g sum_ij G_ij, n_graphs x
+    sum_ij allowed_ij]. The used count keeps the straight-through gradient of every G_ij (its value is the
+    hard count), so a price on it (train.py --comm-cost) reaches the schedulers' logits (choice 9)."""
+    used = sum(g.sum(dim=(-1, -2)) for g in graphs)
+    possible = allowed.sum(dim=(-1, -2)) * len(graphs)
+    return torch.stack([used, possible.to(used.dtype)], dim=-1)
+
+
+def communication_price(link_usage: Tensor) -> Tensor:
+    """A price on bandwidth (choice 9; train.py --comm-cost LAMBDA adds LAMBDA x this to the loss): the mean
+    over a rollout's steps that have a possible link of links used / links possible, through the
+    straight-through estimator. link_usage (..., 2) from StepOutput.link_usage -> scalar in [0, 1]."""
+    used, possible = link_usage[..., 0], link_usage[..., 1]
+    keep = possible > 0
+    if not keep.any():
+        return used.sum() * 0.0
+    return (used[keep] / possible[keep]).mean()

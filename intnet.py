@@ -7,73 +7,27 @@ same network. Equation -> code:
     §III-B1 f_enc ......... ObservationEncoder (Linear + LSTMCell, as MAGIC); message m_i^t = h_i^t
     Eq. (1) fingerprint ... IntNet.initial_state (fp^{-1}) / StepOutput.probs (fp^t) / IntNet._round1 (broadcast)
     Eqs. (2)-(4) .......... IntNet.predict_intentions (recursion of f_obs = ObservationPredictor, intention set)
-    §III-B3 scheduler ..... CommScheduler (+ straight_through_link, comm_range_graph; link_usage, communication_price)
-    Eq. (5) GAT ........... gat_attention (one head, pure function); GATLayer (multi-head, built on it)
+    §III-B3 scheduler ..... CommScheduler (+ straight_through_link, comm_range_graph)
+    Eq. (5) GAT ........... gat_attention (one head, pure function; neighbourhood_softmax); GATLayer (multi-head)
     Fig. 2 heads .......... PolicyValueHeads
     Eq. (6) ............... ObservationPredictor (teacher-forced in IntNet.forward) + obs_prediction_loss
     Eq. (7) ............... discounted_returns + actor_critic_loss
     Table V ............... IntNetConfig
-    (not in the paper) .... channel.py: a V2V channel (packet loss, delay, bytes) between the graphs and the GATs,
-                            off by default (IntNetConfig.channel_*); IntNet.payload_layout lists what one agent sends
 
 Shapes use named axes: B episodes/envs, T time, N agents, H horizon, A actions, O observation size,
 D = enc_hid_size. Adjacency convention everywhere: adj[b, i, j] = 1 when agent i RECEIVES from agent j.
 
-Choices where the paper is ambiguous (each is also commented at the line that implements it):
-  1. §III-B1 f_enc: MAGIC's Linear(O -> D), no activation, then LSTMCell(D, D); the message m_i^t is the
-     LSTM hidden state h_i^t. All baselines share this module.
-  2. Eq. (1) at t = 0 there is no previous policy: fp_i^{-1} is the uniform distribution over A.
-  3. Eq. (1) "broadcasts its fingerprint alongside m_i": the round-1 GAT node feature is [m_i, fp_i^{t-1}].
-  4. Eq. (4) f_obs input: [o_i (or o_hat_i), own fingerprint, mean of the fingerprints i received]; the
-     output is a residual o + delta (last layer zero-initialised, so an untrained f_obs predicts "no change").
-  5. Eq. (4) "fp_{-i}" (who, and how many): the mean over the senders of i's round-1 graph (in range, active,
-     scheduled); out-of-range, inactive and unscheduled agents are left out, and an agent with no sender gets a
-     zero vector (a mean of distributions sums to 1, so zero unambiguously means "nobody").
-  6. Eq. (4) time indices are used as written: h = 1 uses fp^{t-1}, h > 1 uses fp^{t+h-1} from the recursion;
-     likewise the round 1 of imagined step t+h broadcasts fp^{t+h-1} (fp^{t-1} at h = 1; fp^t does not exist yet).
-  7. Eq. (3) m_{-i}^{t+h} at predicted steps: every agent encodes its predicted observation with an imagined
-     LSTM step chained from (h^t, c^t) (never written back to the state) and the imagined messages go through
-     the same two GAT rounds over the same scheduled graphs of step t; the intention slot of round 2 is zero
-     there (the intentions are what is being computed). So pi_theta of Eq. (3) is the very policy of step t.
-  8. Eq. (2) order is kept: I[..., 0, :] = fp^{t+H}, ..., I[..., H-1, :] = fp^{t+1}; round 2 receives it
-     flattened in that order, node feature [round-1 output, flatten(I_i)].
-  9. §III-C "independent supervised loss": f_obs is trained by Eq. (6) only. Its predictions are detached
-     inside the recursion, so L_AC trains encoder, GATs, schedulers and heads through the imagined steps
-     but not f_obs.
- 10. Eq. (6) inputs (o^t, a^t): teacher forcing, the real one-hot actions replace the fingerprints (own action
-     and the mean of the round-1 senders' actions, graph detached); MSE over every feature (the paper's
-     categorical variables get MSE too), mean over valid agent-steps and features.
- 11. §III-B3 scheduler = MAGIC's sub-scheduler: MLP on [z_i, z_j] -> 2 logits -> hard Gumbel-softmax (tau 1,
-     straight-through), channel 1 = link; directed; z = MAGIC's GAT encoder (4 heads averaged, size 32) over the
-     complete graph within range. One sub-scheduler per communication step (two), both reading z (MAGIC).
-     Every link is multiplied by the comm-range mask and active_i * active_j.
- 12. Self loops: the GAT always includes i (Eq. 5 sums over N(i) u {i}), so the scheduler never decides the
-     diagonal and the reported adjacency has a zero diagonal (MAGIC's self_loop_type 1).
- 13. Eq. (5) with a learned graph: alpha_ij is proportional to adj_ij * exp(min(e_ij - max_{k in N(i) u {i}} e_ik, 0)),
-     identical to Eq. (5) for a 0/1 graph, and differentiable in adj so the straight-through gradient reaches the
-     scheduler; the min(., 0) bounds that gradient for closed links that score above every open one.
- 14. GAT details from MAGIC: LeakyReLU slope 0.2, no dropout, a bias after aggregation, ELU after round 1, no
-     activation after round 2, messages to inactive agents zeroed.
- 15. Heads (Fig. 2 "independent linear layers"): policy Linear(cat(h, comm)) -> A logits, value Linear -> 1.
- 16. Eq. (7): A = R - V with V detached; summed over active agent-steps and divided by the number of env
-     steps (MAGIC/IC3Net normalise gradients by the number of steps); no entropy term (MAGIC's default).
-     R_i^t is IntNet's return of the cooperative team reward (reward_type "team"; §III-D "cooperative game").
- 17. Random draws (action, Gumbel noise) come from torch's global RNG and are returned, so a recorded rollout
-     can be recomputed with gradients giving identical actions, graphs and log-probs.
- 18. A price on bandwidth (not in the paper, off by default: train.py --comm-cost LAMBDA, communication_price):
-     LAMBDA x (links used / links possible) per step, averaged over the rollout, added to the loss and passed to
-     the schedulers' logits by the same straight-through estimator the policy loss uses. Why this form: it is the
-     graph density Table III reports, so LAMBDA is the price of the whole graph in units of the loss, and 0 is
-     the paper. The paper's loss has no such term (its Table III density of 0.41 comes from L_AC alone); MAGIC's
-     code has none either (its graph sparsity is whatever the policy gradient makes of it). Without a price the
-     straight-through gradient only says whether a link helps the policy, so the density drifts to 0 or 1.
-     train.py --comm-target RHO makes LAMBDA the Lagrange multiplier of "density <= RHO" instead, adapted by
-     dual ascent after every update (train.adapt_price): a stated bandwidth budget rather than a price.
+Choices where the paper is ambiguous: docs/differences.md, and a comment at each line ("choice N").
+
+Not in the paper, each in a module of its own and entering here through one hook:
+    channel.py  a V2V channel (packet loss, delay) between the graphs and the GATs: each forward call's
+                `link` (Channel.begin; off by default, the paper's instant delivery, channel.INSTANT), and
+                what communication costs: bytes (IntNet.payload_layout), a price on links (channel.link_usage)
+    learner.py  where the random draws come from (learner.Draws): fresh, or an earlier step's replayed (PPO)
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
 from dataclasses import dataclass
 from typing import Optional
@@ -83,12 +37,16 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 import channel
+import learner
+# moved out of this file, re-exported until their callers import them from there (train.py, learner.py, evaluate.py)
+from channel import communication_price  # noqa: F401
+from learner import row_generators  # noqa: F401
 
 __all__ = [
-    "IntNetConfig", "StepOutput", "ObservationEncoder", "gat_attention", "GATLayer", "CommScheduler",
-    "ObservationPredictor", "PolicyValueHeads", "IntNet", "comm_range_graph", "masked_mean_messages",
-    "replayed", "row_generators", "sample_categorical", "straight_through_link", "link_usage", "discounted_returns", "standardized_advantage",
-    "actor_critic_loss", "communication_price", "obs_prediction_loss",
+    "IntNetConfig", "StepOutput", "ObservationEncoder", "gat_attention", "neighbourhood_softmax", "GATLayer",
+    "CommScheduler", "ObservationPredictor", "PolicyValueHeads", "IntNet", "comm_range_graph", "masked_mean_messages",
+    "sample_categorical", "straight_through_link", "discounted_returns", "standardized_advantage",
+    "actor_critic_loss", "obs_prediction_loss",
 ]
 
 
@@ -129,6 +87,7 @@ class IntNetConfig:
     """tau of the schedulers' Gumbel-softmax (MAGIC uses PyTorch's default, 1)"""
     comm_passes: int = 1
     """K: communication passes per step of CommNet / IC3Net (IC3Net's default 1); unused by IntNet"""
+    # beyond the paper: the V2V channel of channel.py, off by default (loss 0, delay 0)
     channel_loss: float = 0.0
     """V2V channel (channel.py, not in the paper): probability p that a link's packet is lost at a step, in [0, 1]"""
     channel_delay: int = 0
@@ -167,7 +126,7 @@ class StepOutput:
     adjacency: list
     """one (B, N, N) 0/1 float per communication round: [i, j] = 1 when i received from j (detached)"""
     draws: dict
-    """every random quantity of this step (leading B axis); pass back as `draws` to replay the step"""
+    """every random quantity of this step (leading B axis, learner.Draws); pass back as `draws` to replay the step"""
     predicted_next_obs: Optional[Tensor] = None
     """(B, N, O): f_obs(o^t, a^t) for Eq. (6) (IntNet only)"""
     intentions: Optional[Tensor] = None
@@ -175,9 +134,8 @@ class StepOutput:
     delivered: Optional[list] = None
     """with a V2V channel (channel.py): per round, the links whose packet arrived (detached); None without"""
     link_usage: Optional[Tensor] = None
-    """(B, 2): links the learned graphs use and links they could use this step (in range, both active), summed
-    over the graphs; the first carries the schedulers' straight-through gradient (train.py --comm-cost).
-    None without a learned scheduler"""
+    """(B, 2): links used and links possible of the learned graphs, the first with the schedulers' gradient
+    (channel.link_usage, for a price on links); None without a learned scheduler"""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -208,81 +166,19 @@ def masked_mean_messages(messages: Tensor, adj: Tensor) -> Tensor:
     return (adj @ messages) / counts
 
 
-def replayed(draws: Optional[dict], key: str):
-    """The recorded draw `key` when replaying a step (draws given), else None (draw afresh)."""
-    return None if draws is None else draws[key]
+def sample_categorical(logits: Tensor, drawn=None, greedy: bool = False, key: str = "action"):
+    """a ~ pi: one of K options per row of `logits` (..., K), with its log-probability and the entropy.
 
-
-_ROW_GENERATORS: Optional[list] = None  # set by row_generators(): one torch.Generator per batch row
-
-
-@contextlib.contextmanager
-def row_generators(generators: list):
-    """Inside this block every random draw of the models (actions, IC3Net's gate, the schedulers'
-    Gumbel noise) takes batch row b's numbers from generators[b] instead of torch's global RNG.
-
-    Row b then draws exactly what a B = 1 rollout seeded like generators[b] draws (the same calls
-    on the same shapes, in the same order), so B episodes played as one batch are the B episodes
-    played one by one (evaluate.py's batched evaluation). Not for training: the trainer's
-    streams share the global RNG."""
-    global _ROW_GENERATORS
-    previous, _ROW_GENERATORS = _ROW_GENERATORS, list(generators)
-    try:
-        yield
-    finally:
-        _ROW_GENERATORS = previous
-
-
-def _per_row(shape_rows: int) -> Optional[list]:
-    """The active row generators (checked against the batch size), or None for the global RNG."""
-    if _ROW_GENERATORS is None:
-        return None
-    if len(_ROW_GENERATORS) != shape_rows:
-        raise ValueError(f"row_generators holds {len(_ROW_GENERATORS)} generators for a batch of {shape_rows} rows")
-    return _ROW_GENERATORS
-
-
-def exponential_noise(like: Tensor) -> Tensor:
-    """Exp(1) noise shaped like `like` (B, ...), from torch's global RNG or row_generators()."""
-    rows = _per_row(like.shape[0])
-    if rows is None:
-        return torch.empty_like(like).exponential_()
-    return torch.stack([torch.empty_like(like[b]).exponential_(generator=g) for b, g in enumerate(rows)])
-
-
-def sample_categorical(logits: Tensor, drawn: Optional[Tensor] = None, greedy: bool = False):
-    """Pick one of K options per row of `logits` (..., K): replayed (`drawn`), argmax, or sampled.
-
-    Returns (choice (...) long, log_prob (...), entropy (...), probs (..., K)).
-    Sampling uses torch's global RNG (torch.multinomial), so seeding torch makes a rollout repeatable
-    (or one generator per batch row, see row_generators).
+    Returns (choice (...) long, log_prob (...), entropy (...), probs (..., K)). `drawn` is where the choice
+    comes from: the step's learner.Draws (its draw `key`, sampled from torch's global RNG, or the recorded
+    one when the step is replayed; choice 17), a recorded choice, or None (a sample; the argmax if greedy).
     """
     log_probs = torch.log_softmax(logits, dim=-1)
     probs = log_probs.exp()
-    if drawn is not None:
-        choice = torch.as_tensor(drawn, dtype=torch.long, device=logits.device)
-    elif greedy:
-        choice = probs.argmax(dim=-1)
-    else:
-        rows = _per_row(probs.shape[0])
-        if rows is None:
-            flat = probs.detach().reshape(-1, probs.shape[-1])
-            choice = torch.multinomial(flat, 1).view(probs.shape[:-1])
-        else:  # row b's draws from its own generator, on the shape a B = 1 call would have
-            choice = torch.stack([torch.multinomial(probs[b].detach().reshape(-1, probs.shape[-1]), 1, generator=g)
-                                  .view(probs.shape[1:-1]) for b, g in enumerate(rows)])
+    choice = learner.Draws.of(drawn, greedy, key).choice(key, probs)
     log_prob = log_probs.gather(-1, choice.unsqueeze(-1)).squeeze(-1)
     entropy = -(probs * log_probs).sum(-1)
     return choice, log_prob, entropy, probs
-
-
-def link_usage(graphs: list, allowed: Tensor) -> Tensor:
-    """Links used and links possible of one step's learned graphs: (B, 2) = [sum_g sum_ij G_ij, n_graphs x
-    sum_ij allowed_ij]. The used count keeps the straight-through gradient of every G_ij (its value is the
-    hard count), so a price on it (train.py --comm-cost) reaches the schedulers' logits."""
-    used = sum(g.sum(dim=(-1, -2)) for g in graphs)
-    possible = allowed.sum(dim=(-1, -2)) * len(graphs)
-    return torch.stack([used, possible.to(used.dtype)], dim=-1)
 
 
 def straight_through_link(logits: Tensor, noise: Tensor, temperature: float = 1.0) -> Tensor:
@@ -304,7 +200,7 @@ def straight_through_link(logits: Tensor, noise: Tensor, temperature: float = 1.
 class ObservationEncoder(nn.Module):
     """f_enc of §III-B1: m_i^t = h_i^t with (h_i^t, c_i^t) = LSTMCell(W o_i^t + b, (h_i^{t-1}, c_i^{t-1})).
 
-    MAGIC's encoder (Linear without activation, then an LSTMCell). `embed` and `recur` are exposed
+    MAGIC's encoder (Linear without activation, then an LSTMCell; choice 1). `embed` and `recur` are exposed
     separately so CommNet/IC3Net can add their message to the LSTM input between the two.
         obs (B, N, O), h, c (B, N, D) -> h, c (B, N, D)
     """
@@ -341,8 +237,8 @@ def project(h: Tensor, W: Tensor) -> Tensor:
     return h @ W
 
 
-def gat_attention(h: Tensor, W: Tensor, a: Tensor, adj: Tensor, senders: Optional[Tensor] = None):
-    """Eq. (5): one graph-attention head, exactly as written in the paper.
+def gat_attention(h: Tensor, W: Tensor, a: Tensor, adj: Tensor):
+    """Eq. (5): one graph-attention head.
 
         e_ij     = LeakyReLU_0.2( a^T [W h_i || W h_j] )
         alpha_ij = exp(e_ij) / sum_{k in N(i) u {i}} exp(e_ik)      for j in N(i) u {i}, else 0
@@ -352,8 +248,6 @@ def gat_attention(h: Tensor, W: Tensor, a: Tensor, adj: Tensor, senders: Optiona
     W   (..., F_in, F_out)
     a   (..., 2 * F_out)  first half multiplies W h_i (receiver), second half W h_j (sender)
     adj (..., N, N)       adj[i, j] = 1 when i receives from j; the diagonal is ignored (i always included)
-    senders (..., N, F_in) optional: what the senders' packets carry when it is not h (a delayed V2V
-                          channel, channel.py: h_j of d steps ago); the self term i always uses h_i
     ->  h_prime (..., N, F_out), alpha (..., N, N)
     Leading axes broadcast (GATLayer uses one for the heads).
     """
@@ -364,27 +258,25 @@ def gat_attention(h: Tensor, W: Tensor, a: Tensor, adj: Tensor, senders: Optiona
     a_recv, a_send = a[..., None, :f_out], a[..., None, f_out:]
     score_recv = (Wh * a_recv).sum(-1, keepdim=True)          # (..., N, 1)
     score_send = (Wh * a_send).sum(-1, keepdim=True)          # (..., N, 1)
-    n = h.shape[-2]
-    eye = torch.eye(n, dtype=torch.bool, device=h.device)
-    if senders is None:
-        e = F.leaky_relu(score_recv + score_send.transpose(-1, -2), negative_slope=0.2)   # (..., N, N)
-    else:  # links j -> i carry the old W h_j; the self loop keeps the current W h_i
-        Ws = project(senders, W)
-        e_links = F.leaky_relu(score_recv + (Ws * a_send).sum(-1, keepdim=True).transpose(-1, -2), negative_slope=0.2)
-        e = torch.where(eye, F.leaky_relu(score_recv + score_send, negative_slope=0.2), e_links)
+    e = F.leaky_relu(score_recv + score_send.transpose(-1, -2), negative_slope=0.2)   # (..., N, N): e_ij
+    alpha = neighbourhood_softmax(e, adj)                     # alpha_ij (choices 12, 13)
+    return alpha @ Wh, alpha
+
+
+def neighbourhood_softmax(e: Tensor, adj: Tensor) -> Tensor:
+    """alpha_ij of Eq. (5): softmax of the scores e_ij over j in N(i) u {i}. e, adj (..., N, N) -> (..., N, N).
+
+    Written as adj_ij * exp(min(e_ij - max_{k in N(i) u {i}} e_ik, 0)) / sum_k (same): for a 0/1 graph exactly
+    Eq. (5), and differentiable in adj, so a straight-through graph's gradient reaches the scheduler (choice 13).
+    """
+    eye = torch.eye(e.shape[-1], dtype=torch.bool, device=e.device)
     weight = torch.where(eye, 1.0, adj.to(e.dtype))           # N(i) u {i}: self always included (choice 12)
-    # Softmax restricted to the neighbourhood, written as weight * exp so that a 0/1 graph gives Eq. (5)
-    # exactly and a straight-through graph still receives gradients (choice 13). The shift is the
-    # neighbours' maximum (finite: i is always there), so e - shift <= 0 on every neighbour and the
-    # clamp only touches non-neighbours (weight 0): their values stay 0, and the gradient a closed
-    # link sends to the scheduler stays bounded (|d alpha / d adj| <= 1) however high its score.
+    # The shift is the neighbours' maximum (finite: i is always there), so e - shift <= 0 on every neighbour and
+    # the clamp only touches non-neighbours (weight 0): their values stay 0, and the gradient a closed link
+    # sends to the scheduler stays bounded (|d alpha / d adj| <= 1) however high its score.
     shift = e.masked_fill(weight <= 0, float("-inf")).amax(dim=-1, keepdim=True).detach()
     numer = weight * torch.exp((e - shift).clamp(max=0.0))
-    alpha = numer / numer.sum(dim=-1, keepdim=True)
-    if senders is None:
-        return alpha @ Wh, alpha
-    self_weight = alpha.diagonal(dim1=-2, dim2=-1)[..., None]   # (..., N, 1): alpha_ii
-    return alpha.masked_fill(eye, 0.0) @ Ws + self_weight * Wh, alpha
+    return numer / numer.sum(dim=-1, keepdim=True)
 
 
 class GATLayer(nn.Module):
@@ -392,7 +284,7 @@ class GATLayer(nn.Module):
 
     Heads are concatenated (round 1: gat_num_heads x gat_hid_size) or averaged (round 2 and the
     scheduler's encoder); a bias is added after aggregation (MAGIC).
-        x (B, N, F_in), adj (B, N, N)[, senders (B, N, F_in)] -> out (B, N, K*F_out or F_out), alpha (B, K, N, N)
+        x (B, N, F_in), adj (B, N, N) -> out (B, N, K*F_out or F_out), alpha (B, K, N, N)
     """
 
     def __init__(self, in_size: int, out_size: int, num_heads: int, average: bool):
@@ -406,15 +298,18 @@ class GATLayer(nn.Module):
         nn.init.normal_(self.W, std=gain * math.sqrt(2.0 / (in_size + num_heads * out_size)))
         nn.init.normal_(self.a, std=gain * math.sqrt(2.0 / (out_size + num_heads)))
 
-    def forward(self, x: Tensor, adj: Tensor, senders: Optional[Tensor] = None):
+    def forward(self, x: Tensor, adj: Tensor):
         # one gat_attention call for all K heads: a head axis K is inserted before the agent axis
-        old = None if senders is None else senders.unsqueeze(-3)   # delayed channel: what the links carry
-        heads, alpha = gat_attention(x.unsqueeze(-3), self.W, self.a, adj.unsqueeze(-3), old)  # (B, K, N, F_out)
+        heads, alpha = gat_attention(x.unsqueeze(-3), self.W, self.a, adj.unsqueeze(-3))  # (B, K, N, F_out)
+        return self.combine_heads(heads), alpha
+
+    def combine_heads(self, heads: Tensor) -> Tensor:
+        """(B, K, N, F_out) -> (B, N, K*F_out) concatenated, head-major per agent, or (B, N, F_out) averaged; + bias."""
         if self.average:
             out = heads.mean(dim=-3)
         else:
-            out = heads.transpose(-3, -2).flatten(-2)          # (B, N, K*F_out), head-major per agent
-        return out + self.bias, alpha
+            out = heads.transpose(-3, -2).flatten(-2)
+        return out + self.bias
 
 
 # ----------------------------------------------------------------------------------------------
@@ -427,7 +322,7 @@ class CommScheduler(nn.Module):
     for every ordered pair (i, j) an MLP reads [z_i, z_j] and gives 2 logits; a hard Gumbel-softmax
     (straight-through) picks G_ij = channel 1; G is multiplied by the allowed graph (range x active).
         messages (B, N, D), allowed (B, N, N) -> list of n_graphs (B, N, N) 0/1 graphs, draws
-    Draw keys: "gumbel_1", "gumbel_2", ... each (B, N, N, 2) Gumbel(0, 1) noise (zeros when greedy).
+    Draw keys (learner.Draws): "gumbel_1", "gumbel_2", ... each (B, N, N, 2) Gumbel(0, 1) noise (zeros when greedy).
     """
 
     def __init__(self, hid_size: int, encoder_out_size: int, encoder_num_heads: int, n_graphs: int,
@@ -458,23 +353,17 @@ class CommScheduler(nn.Module):
         pre = recv[..., :, None, :] + send[..., None, :, :]    # (B, N, N, hidden): [i, j] = W [z_i || z_j] + b
         return mlp[1:](pre)
 
-    def forward(self, messages: Tensor, allowed: Tensor, draws: Optional[dict] = None, greedy: bool = False):
+    def forward(self, messages: Tensor, allowed: Tensor, draws=None, greedy: bool = False):
+        """draws: the step's learner.Draws, or a recorded out.draws to replay, or None (fresh noise)."""
+        rng = learner.Draws.of(draws, greedy)                  # where the Gumbel noise comes from (choice 17)
         z, _ = self.encoder(messages, allowed)                 # MAGIC's gat_encoder, all links in range (choice 11)
-        graphs, new_draws = [], {}
+        graphs = []
         for k, mlp in enumerate(self.pair_mlps, start=1):      # one sub-scheduler per communication step
             logits = self.pair_logits(mlp, z)
-            key = f"gumbel_{k}"
-            if draws is not None:
-                noise = torch.as_tensor(draws[key], dtype=logits.dtype, device=logits.device)
-            elif greedy:
-                noise = torch.zeros_like(logits)
-            else:  # Gumbel(0, 1) = -log(Exp(1)), from torch's global RNG like F.gumbel_softmax;
-                # the clamp turns a (rare) exact 0 of the exponential into a finite, huge noise instead of inf
-                noise = -exponential_noise(logits).clamp_(min=torch.finfo(logits.dtype).tiny).log()
-            new_draws[key] = noise
+            noise = rng.gumbel(f"gumbel_{k}", logits)          # (B, N, N, 2) Gumbel(0, 1)
             # never a link outside range or to/from an inactive agent; the diagonal is 0 here (choice 12)
             graphs.append(straight_through_link(logits, noise, self.temperature) * allowed)
-        return graphs, new_draws
+        return graphs, rng.taken
 
 
 # ----------------------------------------------------------------------------------------------
@@ -495,12 +384,12 @@ class ObservationPredictor(nn.Module):
             nn.Linear(hid_size, hid_size), nn.ReLU(),
             nn.Linear(hid_size, obs_dim),
         )
-        # residual form starts as "the next observation equals this one", a strong baseline for 1-step LiDAR
+        # residual form starts as "the next observation equals this one", a strong baseline for 1-step LiDAR (choice 4)
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
 
     def forward(self, obs: Tensor, own: Tensor, others: Tensor) -> Tensor:
-        return obs + self.net(torch.cat([obs, own, others], dim=-1))
+        return obs + self.net(torch.cat([obs, own, others], dim=-1))  # [o_i, own, others] -> o_i + delta (choice 4)
 
 
 class PolicyValueHeads(nn.Module):
@@ -537,8 +426,9 @@ class IntNet(nn.Module):
     State: {"h", "c": (B, N, D) LSTM, "fingerprint": (B, N, A) fp^{t-1}} (+ "channel_*" with a V2V channel).
     Draws: {"action": (B, N), "gumbel_1", "gumbel_2": (B, N, N, 2)} (no Gumbel keys without scheduler;
     + "channel_u" (B, N, N) with a lossy channel).
-    A V2V channel (cfg.channel_*, channel.py; off by default) sits between the graphs and the GAT rounds:
-    every round, the imagined ones included, reads the delivered links and the senders' old content.
+    Every message crosses the step's `link` (channel.py): the paper's instant delivery, or a V2V channel
+    (cfg.channel_*, off by default) whose rounds, the imagined ones included, read the delivered links and
+    the senders' old content.
     """
 
     reward_type = "team"  # cooperative game (§III-D): every agent is trained on the team reward
@@ -555,23 +445,7 @@ class IntNet(nn.Module):
         self.round2 = GATLayer(cfg.gat_num_heads * cfg.gat_hid_size + H * A, D, cfg.gat_num_heads_out, average=True)
         self.obs_predictor = ObservationPredictor(obs_dim, A, cfg.obs_predictor_hid_size)
         self.heads = PolicyValueHeads(2 * D, A)
-        self.channel = channel.make_channel(cfg, channel.payload_parts(self.payload_layout()))
-
-    def payload_layout(self) -> list:
-        """What one agent sends per step: [(round, adjacency index, {part: float32 count})] (channel.py).
-
-        Rounds 1-2 of Eqs. (1)-(2) and, per imagined step t+k of Eqs. (2)-(4), the imagined message
-        (+ fingerprint fp^{t+k-1}; at k = 1 it is fp^{t-1}, already sent in round 1) and the imagined
-        round-1 output, over the same two graphs (channel.py choice 4)."""
-        D, A, H = self.cfg.enc_hid_size, self.n_actions, self.cfg.horizon
-        round1_out = self.cfg.gat_num_heads * self.cfg.gat_hid_size
-        layout = [("round 1", 0, {"message": D, "fingerprint": A}),
-                  ("round 2", 1, {"round1_out": round1_out, "intentions": H * A})]
-        for k in range(1, H + 1):
-            layout.append((f"imagined t+{k}, round 1", 0, {f"imagined{k}_message": D,
-                                                           **({f"imagined{k}_fingerprint": A} if k > 1 else {})}))
-            layout.append((f"imagined t+{k}, round 2", 1, {f"imagined{k}_round1_out": round1_out}))
-        return layout
+        self.channel = channel.make_channel(cfg, self.payload_layout())
 
     def initial_state(self, batch_size: int, n_agents: int) -> dict:
         D, A = self.cfg.enc_hid_size, self.n_actions
@@ -582,21 +456,23 @@ class IntNet(nn.Module):
                 **self.channel.initial_state(batch_size, n_agents)}    # {} without a channel
 
     # -- the two communication rounds, used by the real step and by every imagined step ---------
-    def _round1(self, messages: Tensor, fingerprint: Tensor, graph: Tensor, senders: Optional[Tensor] = None) -> Tensor:
-        """First communication step: [m_i, fp_i^{t-1}] over G1 (Eq. 1 + Eq. 5). -> (B, N, K*gat_hid)
-        `senders`: the same node features as the links deliver them, when a delayed channel ages them."""
-        out, _ = self.round1(torch.cat([messages, fingerprint], dim=-1), graph, senders)  # fingerprint rides with m_i (choice 3)
+    # `link` is the step's channel (channel.INSTANT: the paper's), `names` the payload names of what is sent
+    def _round1(self, messages: Tensor, fingerprint: Tensor, graph: Tensor, link: channel.Link = channel.INSTANT,
+                names: tuple = ("message", "fingerprint")) -> Tensor:
+        """First communication step: [m_i, fp_i^{t-1}] over G1 (Eq. 1 + Eq. 5). -> (B, N, K*gat_hid)"""
+        # the fingerprint rides with m_i (choice 3)
+        out, _ = link.attend(self.round1, {names[0]: messages, names[1]: fingerprint}, graph)
         return F.elu(out)                                      # ELU after round 1, as MAGIC (choice 14)
 
     def _round2(self, round1_out: Tensor, intentions: Tensor, graph: Tensor, active: Tensor,
-                senders: Optional[Tensor] = None) -> Tensor:
+                link: channel.Link = channel.INSTANT, names: tuple = ("round1_out", "intentions")) -> Tensor:
         """Second communication step: [round-1 output, flatten(I_i)] over G2 (Eq. 2 + Eq. 5). -> (B, N, D)"""
-        out, _ = self.round2(torch.cat([round1_out, intentions.flatten(-2)], dim=-1), graph, senders)
+        out, _ = link.attend(self.round2, {names[0]: round1_out, names[1]: intentions.flatten(-2)}, graph)
         return out * active[..., None].to(out.dtype)  # an inactive agent receives nothing (MAGIC)
 
     def predict_intentions(self, obs: Tensor, h: Tensor, c: Tensor, fingerprint: Tensor, graph1: Tensor,
                            graph2: Tensor, active: Tensor, horizon: Optional[int] = None,
-                           relay: Optional[channel.Relay] = None) -> Tensor:
+                           link: channel.Link = channel.INSTANT) -> Tensor:
         """Eqs. (2)-(4): the intention set I_i^{t+H}, for all agents jointly.
 
             o_hat^{t+1}   = f_obs(o^t,         fp^{t-1})                         Eq. (4), h = 1
@@ -608,8 +484,8 @@ class IntNet(nn.Module):
         latest predicted fingerprints (through graph1, the round-1 graph that carries fingerprints).
         obs (B, N, O); h, c (B, N, D) = this step's LSTM state; fingerprint (B, N, A) = fp^{t-1};
         graph1, graph2 (B, N, N); active (B, N) -> (B, N, H, A). `horizon` defaults to cfg.horizon.
-        relay: this step's V2V channel (channel.py), None without one: graph1/graph2 are then the delivered
-        graphs, and every imagined exchange reads the senders' content of d steps ago (channel.py choice 4).
+        link: the step's channel (the paper's instant one by default); the imagined messages cross it too
+        (channel.py choice 4), under the payload names of payload_layout.
         """
         H = self.cfg.horizon if horizon is None else horizon
         # at imagined steps the round-2 intention slot is empty: they are what is being computed (choice 7)
@@ -617,16 +493,15 @@ class IntNet(nn.Module):
         predicted_obs, fp = obs, fingerprint                  # h = 1 starts from o^t and fp^{t-1} (choice 6)
         future = []
         for k in range(1, H + 1):  # the recursion of Eq. (4); each pass handles every agent of every episode
-            fp_key = "fingerprint" if k == 1 else f"imagined{k}_fingerprint"   # channel payload names
-            # fp_{-i}: only the fingerprints i received (choice 5), as the channel delivers them
-            others_fp = masked_mean_messages(channel.value(relay, fp_key, fp), graph1)
+            fp_name = "fingerprint" if k == 1 else f"imagined{k}_fingerprint"  # fp^{t-1} is round 1's
+            # fp_{-i}: only the fingerprints i received (choice 5)
+            others_fp = masked_mean_messages(link.value(fp_name, fp), graph1)
             # Eq. (4); detached so L_AC does not train f_obs, which Eq. (6) alone trains (choice 9)
             predicted_obs = self.obs_predictor(predicted_obs, fp, others_fp).detach()
             h, c = self.encoder(predicted_obs, h, c)           # imagined message m_hat^{t+h}, never stored
-            round1_out = self._round1(h, fp, graph1, channel.senders(relay, {f"imagined{k}_message": h, fp_key: fp}))
-            comm = self._round2(round1_out, no_intentions, graph2, active,
-                                channel.senders(relay, {f"imagined{k}_round1_out": round1_out},
-                                                constant=no_intentions.flatten(-2)))
+            round1_out = self._round1(h, fp, graph1, link, (f"imagined{k}_message", fp_name))
+            # (the empty intention slot, named None, is not sent)
+            comm = self._round2(round1_out, no_intentions, graph2, active, link, (f"imagined{k}_round1_out", None))
             fp = torch.softmax(self.heads.policy(torch.cat([h, comm], dim=-1)), dim=-1)  # Eq. (3)
             future.append(fp)
         return torch.stack(future[::-1], dim=-2)               # Eq. (2) order: fp^{t+H} first (choice 8)
@@ -641,6 +516,7 @@ class IntNet(nn.Module):
         """
         active = torch.as_tensor(active, dtype=torch.bool)
         allowed = comm_range_graph(comm_mask, active)           # (B, N, N): range x active, no self
+        rng = learner.Draws(draws, greedy)                      # the step's random draws, fresh or replayed (choice 17)
 
         # 1. f_enc (§III-B1): the message is the new hidden state
         h, c = self.encoder(obs, state["h"], state["c"])
@@ -648,40 +524,53 @@ class IntNet(nn.Module):
 
         # 2. one learned graph per communication step (§III-B3), or all links in range (Table III)
         if self.scheduler is not None:
-            (graph1, graph2), new_draws = self.scheduler(h, allowed, draws, greedy)
-            usage = link_usage([graph1, graph2], allowed)     # for the price on links (--comm-cost)
+            (graph1, graph2), _ = self.scheduler(h, allowed, rng)
+            usage = channel.link_usage([graph1, graph2], allowed)   # for a price on links (choice 18)
         else:
             graph1 = graph2 = allowed
-            new_draws, usage = {}, None
+            usage = None
 
         scheduled = [graph1.detach(), graph2.detach()]      # what is sent (graph density, bytes)
-        # V2V channel (channel.py; None when off): drop links, age the content the links carry
-        relay = self.channel.begin(state, active, draws)
-        graph1, graph2 = channel.deliver(relay, graph1), channel.deliver(relay, graph2)
+        link = self.channel.begin(state, active, rng.recorded)  # the step's channel: channel.INSTANT when off
+        graph1, graph2 = link.deliver(graph1), link.deliver(graph2)
 
         # 3-5. round 1 (messages + fingerprints), intentions, round 2 (intentions)
-        round1_out = self._round1(h, fp_prev, graph1, channel.senders(relay, {"message": h, "fingerprint": fp_prev}))
-        intentions = self.predict_intentions(obs, h, c, fp_prev, graph1, graph2, active, relay=relay)
-        comm = self._round2(round1_out, intentions, graph2, active,
-                            channel.senders(relay, {"round1_out": round1_out, "intentions": intentions.flatten(-2)}))
+        round1_out = self._round1(h, fp_prev, graph1, link)
+        intentions = self.predict_intentions(obs, h, c, fp_prev, graph1, graph2, active, link=link)
+        comm = self._round2(round1_out, intentions, graph2, active, link)
 
         # 6. policy and value heads (Fig. 2); the action distribution is the next fingerprint (Eq. 1)
         logits, value = self.heads(torch.cat([h, comm], dim=-1))   # choice 15
-        action, log_prob, entropy, probs = sample_categorical(logits, replayed(draws, "action"), greedy)  # choice 17
-        new_draws["action"] = action
+        action, log_prob, entropy, probs = sample_categorical(logits, rng)
 
         # 7. Eq. (6) input: f_obs(o^t, a^t) with the real actions in place of the fingerprints (choice 10)
         taken = F.one_hot(action, self.n_actions).to(obs.dtype)
-        # (with a channel graph1 is the delivered graph: f_obs learns from the senders it will hear; the actions
-        # are this step's, a teacher-forced target of what happened, not a message, so they are not aged)
+        # (graph1 is the delivered graph: f_obs learns from the senders it will hear; the actions are this step's,
+        # a teacher-forced target of what happened, not a message, so a delayed channel does not age them)
         predicted_next_obs = self.obs_predictor(obs, taken, masked_mean_messages(taken, graph1.detach()))
 
-        new_state, new_draws = channel.finish(relay, {"h": h, "c": c, "fingerprint": probs}, new_draws)
+        new_state, new_draws = link.finish({"h": h, "c": c, "fingerprint": probs}, rng.taken)
         out = StepOutput(action=action, log_prob=log_prob, entropy=entropy, probs=probs, value=value,
                          adjacency=scheduled, draws=new_draws, predicted_next_obs=predicted_next_obs,
-                         intentions=intentions, link_usage=usage,
-                         delivered=None if relay is None else [graph1.detach(), graph2.detach()])
+                         intentions=intentions, link_usage=usage, delivered=link.delivered([graph1, graph2]))
         return out, new_state
+
+    # -- beyond the paper: what one agent puts on the air (channel.py counts it, and ages it) ----
+    def payload_layout(self) -> list:
+        """What one agent sends per step: [(round, adjacency index, {part: float32 count})] (channel.py).
+
+        Rounds 1-2 of Eqs. (1)-(2) and, per imagined step t+k of Eqs. (2)-(4), the imagined message
+        (+ fingerprint fp^{t+k-1}; at k = 1 it is fp^{t-1}, already sent in round 1) and the imagined
+        round-1 output, over the same two graphs (channel.py choice 4). The names are those the rounds send."""
+        D, A, H = self.cfg.enc_hid_size, self.n_actions, self.cfg.horizon
+        round1_out = self.cfg.gat_num_heads * self.cfg.gat_hid_size
+        layout = [("round 1", 0, {"message": D, "fingerprint": A}),
+                  ("round 2", 1, {"round1_out": round1_out, "intentions": H * A})]
+        for k in range(1, H + 1):
+            layout.append((f"imagined t+{k}, round 1", 0, {f"imagined{k}_message": D,
+                                                           **({f"imagined{k}_fingerprint": A} if k > 1 else {})}))
+            layout.append((f"imagined t+{k}, round 2", 1, {f"imagined{k}_round1_out": round1_out}))
+        return layout
 
 
 # ----------------------------------------------------------------------------------------------
@@ -731,24 +620,13 @@ def actor_critic_loss(log_prob: Tensor, value: Tensor, returns: Tensor, mask: Te
     the actions already most frequent more frequent still: the policy collapses onto one action.
     """
     mask = mask.to(value.dtype)
-    advantage = (returns - value).detach()
+    advantage = (returns - value).detach()                     # A = R - V, V detached (choice 16)
     if normalize_advantage:
         advantage = standardized_advantage(advantage, mask)
     policy_loss = -(advantage * log_prob * mask).sum()
     value_loss = ((value - returns).pow(2) * mask).sum()
-    env_steps = (mask.sum(-1) > 0).sum().clamp(min=1)
+    env_steps = (mask.sum(-1) > 0).sum().clamp(min=1)         # per env step, as MAGIC/IC3Net (choice 16)
     return (policy_loss + value_coeff * value_loss) / env_steps
-
-
-def communication_price(link_usage: Tensor) -> Tensor:
-    """A price on bandwidth (not in the paper; train.py --comm-cost LAMBDA adds LAMBDA x this to the loss):
-    the mean over a rollout's steps that have a possible link of links used / links possible, through the
-    straight-through estimator. link_usage (..., 2) from StepOutput.link_usage -> scalar in [0, 1]."""
-    used, possible = link_usage[..., 0], link_usage[..., 1]
-    keep = possible > 0
-    if not keep.any():
-        return used.sum() * 0.0
-    return (used[keep] / possible[keep]).mean()
 
 
 def obs_prediction_loss(predicted: Tensor, target: Tensor, mask: Tensor) -> Tensor:

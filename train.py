@@ -6,10 +6,12 @@ One file, read top to bottom (CleanRL style):
                    step for all B*N agents with gradients kept; each stream plays whole episodes
                    until it has batch_size env steps. The envs are engine.py's compiled twin of
                    env.py by default (`--backend engine`) or B env.py envs (`--backend highway-env`).
-  3. losses        Eq. (7) + Eq. (6) on the rollout's (B, T, N) tensors; one optimiser step
-                   (`a2c_update`, the paper's), or PPO's epochs over the replayed rollout
-                   (`ppo_update`, `--algo ppo`; learner.py holds GAE, PPO and the centralised critic).
-  4. main loop     progress bar, CSV + TensorBoard logs, atomic checkpoints, exact --resume, NaN guard.
+  3. learn         learner.py's update rules on the rollout's (B, T, N) tensors: Eq. (7) + Eq. (6) and
+                   one optimiser step (`a2c_update`, the paper's), or PPO's epochs over the replayed
+                   rollout (`ppo_update`, `--algo ppo`), with GAE and the centralised critic beside them.
+  4. main loop     progress bar, progress.csv (one row per ceil(episodes / 1000) episodes: PROGRESS_ROWS) and
+                   TensorBoard, atomic checkpoints (checkpoint.pt: the policy, what evaluate.py reads;
+                   resume.pt: everything an exact --resume needs), NaN guard.
 The evaluation rollout (one env.py episode at B = 1, no gradients) lives in evaluate.py.
 
 Shapes: B streams (envs stepped together), T time steps, N agents (CAVs), O observation size,
@@ -18,20 +20,20 @@ A actions, R communication rounds.
 Implementation details (paper Table V and IC3Net/MAGIC, whose trainer IntNet builds on):
   1. one update = whole episodes from each of `streams` envs until each has >= batch_size env
      steps, as IC3Net's and MAGIC's trainers collect batch_size steps in each of their nprocesses
-     workers and sum the gradients (docs/learners.md, "Batch"); 25 by default, Table V's 200 with --table-v;
+     workers and sum the gradients (docs/extensions.md, "batch_size"); 25 by default, Table V's 200 with --table-v;
                                                                                  collect_rollout
   2. Monte-Carlo returns R_t = r_t + gamma R_{t+1}, gamma = 0.9, cut at every episode's end
-     (a stream plays its episodes back to back);          episode_returns / credited_returns
+     (a stream plays its episodes back to back);  learner.episode_returns / credited_returns
   3. A2C, Eq. (7): advantage R - V (V detached), value loss weighted by value_coeff = 0.01,
      summed over agent-steps and divided by the number of env steps (MAGIC); by default (not in
-     the paper, docs/learners.md) the advantage is standardised per update and an
+     the paper, docs/extensions.md) the advantage is standardised per update and an
      entropy bonus of 0.05 is added; --table-v = Eq. (7) as written;    actor_critic_loss
   4. the observation predictor f_obs is trained at the same time on the same transitions
-     (Eq. 6), masked to agents that act at t and have a real observation at t+1; compute_losses
+     (Eq. 6), masked to agents that act at t and have a real observation at t+1; learner.compute_losses
   5. model.reward_type picks the reward (--reward overrides it, a diagnostic): "team" = the team
-     reward (mean over CAVs) broadcast to every agent, "individual" = each CAV's own; episode_returns
+     reward (mean over CAVs) broadcast to every agent, "individual" = each CAV's own; learner.episode_returns
   6. RMSprop(alpha=0.97, eps=1e-6) as MAGIC, lr 1e-3 (Table V's 1e-4 with --table-v); no
-     gradient clipping (MAGIC's default);                                       make_optimizer
+     gradient clipping (MAGIC's default);                               learner.make_optimizer
   7. the rollout runs the model with gradients, so the loss differentiates exactly the actions
      taken (no second pass);                                                    collect_rollout
   8. seeds: training episode k (counted over all streams, in the order they start) uses the env
@@ -61,6 +63,12 @@ from typing import Optional
 import numpy as np
 import torch
 
+import learner
+from learner import ALGOS, CRITICS, NonFiniteLoss, a2c_update, adapt_price, make_optimizer, ppo_update
+from learner import scheduled_entropy_coeff, scheduled_lr
+# Re-exported: evaluate.py, tools/ and exercises/ call these update-rule helpers as train.X (they live in learner.py).
+from learner import compute_losses, credited_returns, discounted_team_return, episode_returns  # noqa: F401
+from learner import explained_variance  # noqa: F401
 from rules import ACTIONS
 
 METHODS = {
@@ -75,8 +83,6 @@ SCENARIO_NAMES = ("highway", "intersection", "merge", "highway-far")  # env.SCEN
 HORIZONS = range(1, 7)  # Fig. 8 explores H = 1..6
 OPTIMIZERS = ("rmsprop", "adam")
 REWARDS = ("method", "team", "individual")
-ALGOS = ("a2c", "ppo")  # learner.ALGOS (not imported here: keeps --help light)
-CRITICS = ("shared", "central")  # learner.CRITICS
 LR_SCHEDULES = ("constant", "linear")
 CHANNEL_MODELS = ("independent", "gilbert")  # channel.CHANNEL_MODELS (not imported here: keeps --help light)
 ENV_VERSIONS = ("v2", "v1")  # env.VERSIONS (not imported here: env.py pulls in highway-env)
@@ -131,7 +137,8 @@ class Args:
     """parent folder of the run folder <out>/<scenario>__<method>[-n<N>][-hdv<N>][-H<h>][-nosched][-r<reward>][-o<observation>][-tablev][-lrlinear][-ppo][-gae<L>][-central][-cc<LAMBDA>]__<seed>/ (suffixes only
     for non-default settings)"""
     resume: Optional[str] = None
-    """run folder (or its checkpoint.pt) to continue exactly; --episodes may raise the budget"""
+    """run folder (or its resume.pt) to continue exactly: its resume.pt, or the full checkpoint.pt of a run from
+    before resume.pt existed; --episodes may raise the budget"""
     init_from: Optional[str] = None
     """run folder (or its checkpoint.pt, policy-only ones too) whose weights start this run instead of a random
     init: a curriculum, e.g. over the CAV count (the weights are shared by the CAVs and blind to their number,
@@ -169,7 +176,7 @@ class Args:
     the agent's own for IC3Net and MAGIC) | team | individual (a diagnostic, not in the paper; run name
     suffix -rteam / -rindividual)"""
     table_v: bool = False
-    """train with the paper's Table V settings instead of this project's defaults (docs/learners.md):
+    """train with the paper's Table V settings instead of this project's defaults (docs/extensions.md):
     --lr 1e-4 --batch-size 200 --no-advantage-norm --entropy-coeff 0; flags given explicitly still win"""
     algo: str = "a2c"
     """update rule: a2c (Eq. 7: one gradient step per rollout, the paper's) | ppo (PPO's clipped surrogate,
@@ -196,7 +203,7 @@ class Args:
     comm_target: Optional[float] = None
     """a graph-density target RHO in (0, 1) instead of a fixed price (not in the paper): the price becomes the
     Lagrange multiplier of "density <= RHO", raised after every update by --comm-target-step x (the update's
-    density - RHO) and never below 0 (dual ascent, train.adapt_price), starting at --comm-cost; logged as
+    density - RHO) and never below 0 (dual ascent, learner.adapt_price), starting at --comm-cost; logged as
     comm_lambda in progress.csv; run name suffix -ct<RHO>[s<STEP>]"""
     comm_target_step: float = 1e-3
     """--comm-target: the dual ascent's step size (price change per unit of density above the target)"""
@@ -214,7 +221,7 @@ class Args:
     """never torch.compile: run the model eagerly (bit for bit as any eager run of the same seed and code; a
     compiled run differs from it by float rounding). --compile and --eager are per process, not saved"""
     checkpoint_every: int = 500
-    """write runs/.../checkpoint.pt every this many episodes (and always at the end)"""
+    """write runs/.../resume.pt and checkpoint.pt every this many episodes (and always at the end)"""
     run_name: Optional[str] = None
     """run folder name (default: see --out)"""
     tensorboard: bool = True
@@ -222,7 +229,7 @@ class Args:
     debug_nan_at_update: int = -1
     """test hook: make the loss NaN at this update (1-based) to exercise the NaN guard (-1 = off)"""
     channel_loss: float = 0.0
-    """V2V channel (channel.py, docs/channel.md): probability p in [0, 1] that a link's packet is lost at a
+    """V2V channel (channel.py, docs/extensions.md): probability p in [0, 1] that a link's packet is lost at a
     step; 0 = the paper's lossless links. A run trained with a channel gets a -p<p>[-d<d>][-ge<L>] name suffix"""
     channel_delay: int = 0
     """V2V channel: every delivered message is this many steps old (>= 0; nothing arrives before step d)"""
@@ -436,7 +443,7 @@ def make_env(scenario: str, n_cavs=None, render_mode=None, version="v2", backend
 TABLE_V_SETTINGS = dict(lr=1e-4, batch_size=200, advantage_norm=False, entropy_coeff=0.0)
 """What --table-v restores: Table V's learning rate and batch size (per stream, as IC3Net/MAGIC's
 per-process batch_size), Eq. (7)'s raw advantage and no entropy bonus (IC3Net/MAGIC's defaults).
-This project's defaults differ in exactly these four fields (docs/learners.md)."""
+This project's defaults differ in exactly these four fields (docs/extensions.md)."""
 
 LEGACY_FIELDS = ("workers",)
 """Args fields of runs trained by the multi-process trainer (a `workers` field): rollout worker processes."""
@@ -527,8 +534,6 @@ def collect_rollout(envs, model, quota: int) -> dict:
       draws                  {key: (B, T, ...)} every random draw of the model (out.draws), to replay it
       episodes               env.py episode metrics of every episode that ended; env_steps (int)
     """
-    import learner
-
     B, N = envs.n_envs, envs.n_agents
     initial = model.initial_state(B, N)
     state = initial
@@ -575,240 +580,6 @@ def collect_rollout(envs, model, quota: int) -> dict:
     rollout["draws"] = {k: torch.stack([torch.as_tensor(d[k]) for d in drawn], dim=1).detach() for k in drawn[0]}
     rollout["episodes"], rollout["env_steps"] = episodes, int(steps.sum())
     return rollout
-
-
-def tail_value(tail_steps, tail_reward, gamma: float):
-    """Discounted value, seen from the step after an episode's last one, of the `tail_steps` steps
-    that an all-arrived episode skips (env.py v2): each would pay `tail_reward` to every CAV.
-    sum_{j=0}^{L-1} gamma^j * r = r * (1 - gamma^L) / (1 - gamma) (r * L when gamma = 1)."""
-    tail_steps = torch.as_tensor(tail_steps, dtype=torch.float32)
-    tail_reward = torch.as_tensor(tail_reward, dtype=torch.float32)
-    if gamma == 1.0:
-        return tail_reward * tail_steps
-    return tail_reward * (1 - gamma**tail_steps) / (1 - gamma)
-
-
-def credited_returns(rewards, active, running, tail_steps, tail_reward, gamma: float, credit: str = "episode",
-                     ends=None):
-    """R_i^t of Eq. (7): the discounted return credited to agent i's action at step t.
-
-    rewards (B, T, N): what agent i is paid at each step (the team reward broadcast, or its own);
-    active (B, T, N): agent acted; running (B, T): a step of an episode (False in gaps);
-    tail_steps, tail_reward (B, T): nonzero at an episode's last step when it ended early because
-    every CAV arrived; ends (B, T), optional: the last step of each episode, where a row holds
-    episodes back to back (a stream of collect_rollout). -> (B, T, N)
-
-    credit="episode" (v2): the return runs to the end of the *episode*, not to the agent's own
-    arrival, so it includes what the agent (or the team) earns after the agent has arrived, plus
-    the discounted value of the skipped steps; arriving sooner is then never worse than later.
-    credit="own" (v1's trainer): the return stops at the agent's own last step.
-    """
-    import intnet
-
-    rewards, mask = credited_rewards(rewards, active, running, tail_steps, tail_reward, gamma, credit)
-    return intnet.discounted_returns(rewards, mask, gamma, ends)
-
-
-def credited_rewards(rewards, active, running, tail_steps, tail_reward, gamma: float, credit: str = "episode"):
-    """The per-step rewards whose discounted sum credited_returns takes, and its mask: -> (B, T, N) x 2.
-    credit="episode": every step of the episode, the skipped tail folded into the last step's reward;
-    credit="own": the agent's own acting steps."""
-    if credit == "own":
-        mask = active.float()
-        return rewards * mask, mask
-    mask = running.float()[:, :, None].expand_as(rewards)
-    # The skipped steps enter as a terminal value folded into the last step's reward:
-    # R_{T-1} = r_{T-1} + gamma * V_tail, exactly as if the episode had run on to the step limit.
-    rewards = rewards + gamma * tail_value(tail_steps, tail_reward, gamma)[:, :, None]
-    return rewards * mask, mask
-
-
-def episode_returns(batch: dict, reward_type: str, env_version: str, gamma: float, with_rewards: bool = False):
-    """The returns R_i^t the trainer credits to each action (Eq. 7), for a rollout (streams of
-    episodes back to back, collect_rollout) or one recorded episode with a leading row axis.
-
-    Which reward: "team" = infos["team_reward"] broadcast to every agent; "individual" = each
-    agent's own, i.e. the PettingZoo rewards under v1 and every CAV's reward, arrived ones
-    included, under v2. Which credit rule: v1 stops at the agent's own end, v2 runs to the
-    episode's end (credited_returns). -> (B, T, N); with_rewards: (returns, the per-step rewards they
-    sum, credited_rewards), for GAE.
-    """
-    active = batch["active"]
-    if reward_type == "team":  # cooperative team reward, broadcast to every agent
-        rewards = batch["team_reward"][:, :, None].expand(active.shape)
-    elif env_version == "v1":  # per-agent rewards, as the PettingZoo rewards dict gives them
-        rewards = batch["rewards"]
-    else:  # per-agent rewards of every CAV, arrived ones included (they keep earning)
-        rewards = batch["cav_rewards"]
-    credit = "own" if env_version == "v1" else "episode"
-    returns = credited_returns(rewards, active, batch["running"], batch["tail_steps"], batch["tail_reward"], gamma,
-                               credit, batch.get("ends"))
-    if with_rewards:
-        return returns, credited_rewards(rewards, active, batch["running"], batch["tail_steps"], batch["tail_reward"],
-                                         gamma, credit)[0]
-    return returns
-
-
-def explained_variance(value, returns, mask) -> float:
-    """1 - Var(R - V) / Var(R) over the masked entries (1 = the critic predicts the returns; 0 =
-    no better than their mean; NaN when the returns do not vary)."""
-    keep = mask.bool()
-    v, r = value.detach()[keep], returns.detach()[keep]
-    if r.numel() < 2 or float(r.var()) == 0.0:
-        return float("nan")
-    return float(1.0 - (r - v).var() / r.var())
-
-
-def compute_losses(rollout: dict, reward_type: str, args: Args, critic=None, max_steps: int = 0) -> dict:
-    """Eq. (7) actor-critic loss (+ Eq. (6) observation-prediction loss when the model predicts),
-    on a rollout of collect_rollout (or any dict with its keys).
-
-    With --gae-lambda < 1 the R of Eq. (7) is the lambda-return A_gae + V (learner.gae_advantages), so
-    R - V is the GAE advantage; with --critic central, V is the centralised critic's (learner.py)."""
-    import intnet
-    import learner
-
-    mask = rollout["active"].float()
-    returns, rewards = episode_returns(rollout, reward_type, args.env_version, args.gamma, with_rewards=True)
-    value = rollout["value"] if critic is None else learner.critic_values(critic, rollout, max_steps)
-    if args.gae_lambda < 1.0:
-        _, returns = learner.gae_advantages(rewards, value, returns, rollout["active"], rollout["ends"], args.gamma,
-                                            args.gae_lambda)
-    ac_loss = intnet.actor_critic_loss(rollout["log_prob"], value, returns, mask, args.value_coeff,
-                                     normalize_advantage=args.advantage_norm)
-    losses = {"ac_loss": ac_loss, "entropy": (rollout["entropy"] * mask).sum() / mask.sum().clamp(min=1),
-              "explained_variance": explained_variance(value, returns, mask)}
-    loss = ac_loss - args.entropy_coeff * losses["entropy"]
-    if rollout.get("predicted") is not None:  # f_obs against the real next observation, where one exists
-        losses["obs_loss"] = intnet.obs_prediction_loss(rollout["predicted"], rollout["obs_next"], rollout["next_alive"])
-        loss = loss + args.obs_loss_coeff * losses["obs_loss"]
-    loss = loss + price_links(losses, rollout.get("link_usage"), args)
-    losses["loss"] = loss
-    return losses
-
-
-def price_links(losses: dict, link_usage, args: Args):
-    """--comm-cost: LAMBDA x intnet.communication_price (the rollout's graph density, straight-through), logged
-    as losses["comm_price"]; 0 without a price or a learned scheduler. With --comm-target the density is
-    measured even while the price is 0 (adapt_price needs it)."""
-    import intnet
-
-    if not (args.comm_cost or args.comm_target is not None) or link_usage is None:
-        return 0.0
-    losses["comm_price"] = intnet.communication_price(link_usage)
-    return args.comm_cost * losses["comm_price"]
-
-
-def adapt_price(price: float, density: float, args: Args) -> float:
-    """--comm-target: one step of dual ascent on the price of "density <= RHO" (not in the paper):
-        lambda <- max(0, lambda + step * (density - RHO))
-    where density is the last update's graph density (losses["comm_price"]). A graph denser than the
-    target raises the price, a sparser one lowers it; at a fixed point the density is RHO or the price 0."""
-    return max(0.0, price + args.comm_target_step * (density - args.comm_target))
-
-
-def gradient_step(loss, params: list, optimizer, args: Args, update: int):
-    """Backward, measure (and with --max-grad-norm clip) the gradient norm, one optimiser step.
-    Raises NonFiniteLoss before touching the weights when the loss or the gradient is not finite."""
-    if not torch.isfinite(loss):
-        raise NonFiniteLoss(f"loss is {loss.item()} at update {update}")
-    optimizer.zero_grad()
-    loss.backward()
-    max_norm = args.max_grad_norm if args.max_grad_norm > 0 else float("inf")  # inf: measure, do not clip
-    grad_norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
-    if not torch.isfinite(grad_norm):
-        raise NonFiniteLoss(f"gradient norm is {grad_norm.item()} at update {update}")
-    optimizer.step()
-    return grad_norm
-
-
-def a2c_update(model, critic, optimizer, rollout: dict, reward_type: str, args: Args, update: int, max_steps: int):
-    """--algo a2c: one gradient step on the whole rollout (Eq. 7 + Eq. 6). -> (losses, grad_norm)"""
-    losses = compute_losses(rollout, reward_type, args, critic, max_steps)
-    loss = losses["loss"]
-    if args.debug_nan_at_update == update:
-        loss = loss * float("nan")
-    grad_norm = gradient_step(loss, trained_parameters(model, critic), optimizer, args, update)
-    return losses, grad_norm
-
-
-def ppo_update(model, critic, optimizer, rollout: dict, reward_type: str, args: Args, update: int, max_steps: int):
-    """--algo ppo: --ppo-epochs passes over a rollout collected without gradients, each split into
-    --ppo-minibatches slices of streams; every slice is replayed with its recorded draws
-    (learner.replay_rollout) and takes one step on PPO's clipped surrogate with GAE advantages, the
-    value loss against the lambda-returns, the entropy bonus and Eq. (6). -> (losses of the last
-    slice, with the mean clip fraction and the explained variance of the collection's values; grad_norm)"""
-    import intnet
-    import learner
-
-    active = rollout["active"]
-    mask = active.float()
-    returns, rewards = episode_returns(rollout, reward_type, args.env_version, args.gamma, with_rewards=True)
-    with torch.no_grad():
-        old_value = rollout["value"] if critic is None else learner.critic_values(critic, rollout, max_steps)
-    advantages, targets = learner.gae_advantages(rewards, old_value, returns, active, rollout["ends"], args.gamma,
-                                                 args.gae_lambda)
-    if args.advantage_norm:
-        advantages = intnet.standardized_advantage(advantages, mask)
-    params, clipped = trained_parameters(model, critic), []
-    for epoch in range(args.ppo_epochs):
-        for rows in torch.randperm(active.shape[0]).chunk(args.ppo_minibatches):
-            replay = learner.replay_rollout(model, rollout, rows)
-            m = mask[rows]
-            policy_loss, clip_fraction = learner.ppo_policy_loss(replay["log_prob"], rollout["log_prob"][rows],
-                                                                 advantages[rows], m, args.ppo_clip)
-            part = {k: rollout[k][rows] for k in ("obs", "active", "ends")}
-            value = replay["value"] if critic is None else learner.critic_values(critic, part, max_steps)
-            count = m.sum().clamp(min=1)
-            value_loss = ((value - targets[rows]).pow(2) * m).sum() / count
-            entropy = (replay["entropy"] * m).sum() / count
-            loss = policy_loss + args.value_coeff * value_loss - args.entropy_coeff * entropy
-            losses = {"ac_loss": policy_loss + args.value_coeff * value_loss, "entropy": entropy}
-            if replay["predicted"] is not None:
-                losses["obs_loss"] = intnet.obs_prediction_loss(replay["predicted"], rollout["obs_next"][rows],
-                                                                rollout["next_alive"][rows])
-                loss = loss + args.obs_loss_coeff * losses["obs_loss"]
-            loss = loss + price_links(losses, replay["link_usage"], args)
-            if args.debug_nan_at_update == update:
-                loss = loss * float("nan")
-            grad_norm = gradient_step(loss, params, optimizer, args, update)
-            clipped.append(float(clip_fraction))
-    losses.update(loss=loss, clip_fraction=float(np.mean(clipped)),
-                  explained_variance=explained_variance(old_value, targets, mask))
-    return losses, grad_norm
-
-
-def trained_parameters(model, critic) -> list:
-    """What the optimiser trains: the model's parameters, then the centralised critic's (if any)."""
-    return list(model.parameters()) + ([] if critic is None else list(critic.parameters()))
-
-
-def scheduled_lr(args: Args, episodes_done: int, anchor: Optional[list] = None) -> float:
-    """The learning rate of the update that starts after `episodes_done` training episodes (--lr-schedule).
-
-    linear: from lr0 at episode e0 to 0 at --episodes, with (e0, lr0) = `anchor`, (0, --lr) for a run
-    trained at one budget; a resume that changes the budget anchors the line where the run stands
-    (train(): progress["lr_anchor"]), so the lr goes on falling from its current value, never jumps."""
-    if args.lr_schedule == "linear":
-        e0, lr0 = anchor if anchor is not None else (0, args.lr)
-        return lr0 * max(0.0, 1.0 - (episodes_done - e0) / (args.episodes - e0)) if args.episodes > e0 else 0.0
-    return args.lr
-
-
-def scheduled_entropy_coeff(args: Args, episodes_done: int) -> float:
-    """The entropy bonus weight of the update that starts after `episodes_done` training episodes
-    (--entropy-schedule): --entropy-coeff, or with linear --entropy-coeff x (1 - episodes_done / --episodes),
-    never below 0."""
-    if args.entropy_schedule == "linear":
-        return args.entropy_coeff * max(0.0, 1.0 - episodes_done / args.episodes)
-    return args.entropy_coeff
-
-
-def make_optimizer(model, args: Args, critic=None):
-    params = trained_parameters(model, critic)
-    if args.optimizer == "rmsprop":
-        return torch.optim.RMSprop(params, lr=args.lr, alpha=0.97, eps=1e-6)
-    return torch.optim.Adam(params, lr=args.lr)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -870,15 +641,35 @@ def save_checkpoint(path: str, payload: dict) -> None:
     os.replace(tmp, path)
 
 
-RESUME_ONLY = ("optimizer", "rng")
-"""Checkpoint entries that only an exact --resume needs; evaluation reads the rest (model, config, counters)."""
+RESUME_ONLY = ("optimizer", "rng", "progress_log")
+"""Run-state entries that only an exact --resume needs; evaluation reads the rest (model, config, counters)."""
+CHECKPOINT, RESUME = "checkpoint.pt", "resume.pt"
+"""A run folder's two files. checkpoint.pt: policy_checkpoint, the weights with their config and counters (what
+evaluate.py, --init-from and a committed run keep). resume.pt: the whole run state, weights included, so that one
+file is always consistent (git ignores it). Runs trained before resume.pt existed have a full checkpoint.pt."""
 
 
 def policy_checkpoint(ckpt: dict) -> dict:
-    """A checkpoint without RESUME_ONLY (the optimiser's and the RNGs' state): about half the file, the same
-    policy, config and counters, so it evaluates exactly as the full one. Run folders take this form
-    (tools/sweep.py --slim), as the committed bandwidth runs are; train.py --resume refuses it in one line (resolve_resume)."""
+    """A run state without RESUME_ONLY (the optimiser's and the RNGs' state, progress.csv's pending updates): about
+    half the file, the same policy, config and counters, so it evaluates exactly as the full one. train.py writes
+    checkpoint.pt in this form; tools/thin_progress.py (and tools/sweep.py --slim) convert older full ones."""
     return {**{k: v for k, v in ckpt.items() if k not in RESUME_ONLY}, "policy_only": True}
+
+
+def save_run(run_dir: str, state: dict) -> None:
+    """resume.pt, then checkpoint.pt (its policy_checkpoint), each atomically: a kill between the two leaves a
+    resume.pt one checkpoint ahead of checkpoint.pt, each consistent in itself."""
+    save_checkpoint(os.path.join(run_dir, RESUME), state)
+    save_checkpoint(os.path.join(run_dir, CHECKPOINT), policy_checkpoint(state))
+
+
+def resume_file(path: str) -> str:
+    """What --resume reads, given a run folder or one of its files: the folder's resume.pt, or its checkpoint.pt
+    where it has none (a run trained before resume.pt existed, whose checkpoint.pt is full)."""
+    if not os.path.isdir(path) and os.path.basename(path) != CHECKPOINT:
+        return path  # resume.pt itself (or a file of another name)
+    resume = os.path.join(os.path.dirname(checkpoint_file(path)), RESUME)
+    return resume if os.path.isfile(resume) else checkpoint_file(path)
 
 
 class DamagedRun(ValueError):
@@ -887,7 +678,7 @@ class DamagedRun(ValueError):
 
 def checkpoint_file(path: str) -> str:
     """A run folder's checkpoint.pt, or `path` itself when it names the file (--resume, --init-from, evaluation)."""
-    return os.path.join(path, "checkpoint.pt") if os.path.isdir(path) else path
+    return os.path.join(path, CHECKPOINT) if os.path.isdir(path) else path
 
 
 def load_checkpoint(path: str) -> dict:
@@ -950,20 +741,11 @@ def action_shares(episodes: list[dict]) -> dict:
     return {field: float(share) for field, share in zip(ACTION_SHARE_FIELDS, shares)}
 
 
-def discounted_team_return(episode: dict, gamma: float) -> float:
-    """R^0 of the team reward of one recorded episode, skipped all-arrived steps included: the
-    quantity the team-reward learners maximise (credited_returns at t = 0)."""
-    team = torch.as_tensor(episode["team_reward"], dtype=torch.float32)[None, :, None]
-    ones = torch.ones(team.shape[:2], dtype=torch.bool)
-    tail_steps = torch.as_tensor(episode["tail_steps"])[None]
-    tail_reward = torch.as_tensor(episode["tail_reward"])[None]
-    return float(credited_returns(team, ones[..., None], ones, tail_steps, tail_reward, gamma)[0, 0, 0])
-
-
 def throughput(progress_csv: str, skip_updates: int = 1) -> dict:
     """Training throughput of a run from its progress.csv (for tools/bench.py and docs/benchmarks.md).
 
-    Skips the first `skip_updates` updates (they include start-up and numba's first compilation).
+    Skips the first `skip_updates` rows (they include start-up and numba's first compilation): updates, for a run
+    of up to 1,000 episodes (PROGRESS_ROWS); collect_s and learn_s are sums over each row's updates.
     env_steps_per_s: env steps / wall time (collection, learning, logging, checkpoints all in);
     learn_fraction: learning time (losses, backward pass, optimiser step) / wall time; the forward
     pass runs during the rollout (collect_s).
@@ -980,10 +762,6 @@ def throughput(progress_csv: str, skip_updates: int = 1) -> dict:
     wall = float(rows[-1]["wall_s"]) - float(before["wall_s"])
     return {"updates": len(used), "env_steps": steps, "wall_s": wall, "collect_s": collect, "learn_s": learn,
             "env_steps_per_s": steps / wall, "learn_fraction": learn / wall}
-
-
-class NonFiniteLoss(RuntimeError):
-    pass
 
 
 class _StopRequest:
@@ -1008,16 +786,17 @@ class _StopRequest:
 
 
 # ----------------------------------------------------------------------------------------------
-# Main loop.
+# Opening a run: --resume, --init-from, the run folder, the learner.
 # ----------------------------------------------------------------------------------------------
 def resolve_resume(args: Args, explicit: set) -> tuple[Args, dict]:
     """Continue a run: its saved config wins; only --episodes (the budget) may change, and --compile /
     --eager (speed, not the equations) are this process's own."""
-    ckpt = load_checkpoint(args.resume)
+    path = resume_file(args.resume)
+    ckpt = load_checkpoint(path)
     if ckpt.get("policy_only"):
-        raise ValueError(f"{args.resume} holds the policy only (no optimiser or RNG state: a slimmed committed run), "
-                         f"which evaluates but cannot continue exactly; retrain it with the command in its "
-                         f"commands.txt, or take its full checkpoint from git history (docs/reproducing.md)")
+        raise ValueError(f"{path} holds the policy only (no optimiser or RNG state) and no resume.pt is beside it "
+                         f"(a committed run), so it evaluates but cannot continue exactly; retrain it with the command "
+                         f"in its commands.txt, or take its full checkpoint from git history (docs/reproducing.md)")
     saved = saved_args(ckpt["config"])
     for name in sorted(explicit - {"resume", "episodes", "compile", "eager"}):
         if getattr(args, name) != getattr(saved, name):
@@ -1052,8 +831,9 @@ def open_run(args: Args, explicit: frozenset) -> tuple[Args, Optional[dict], Opt
 
     ckpt = None
     if args.resume is not None:
-        if not os.path.isfile(checkpoint_file(args.resume)):
-            raise RunError(f"--resume {args.resume}: no checkpoint.pt there (give a run folder or its checkpoint)")
+        if not os.path.isfile(resume_file(args.resume)):
+            raise RunError(f"--resume {args.resume}: no checkpoint.pt there (give a run folder, its resume.pt or "
+                           f"its checkpoint.pt)")
         args, ckpt = resolve_resume(args, set(explicit))
     if args.init_from is not None and not os.path.isfile(checkpoint_file(args.init_from)):
         raise RunError(f"--init-from {args.init_from}: no checkpoint.pt there (give a run folder or its checkpoint)")
@@ -1070,7 +850,7 @@ def open_run(args: Args, explicit: frozenset) -> tuple[Args, Optional[dict], Opt
     else:
         default_n = env_module.SCENARIOS[args.scenario]["n_cavs"]
         run_dir = os.path.join(args.out, args.run_name or default_run_name(args, default_n))
-    if ckpt is None and os.path.exists(os.path.join(run_dir, "checkpoint.pt")):
+    if ckpt is None and any(os.path.exists(os.path.join(run_dir, f)) for f in (CHECKPOINT, RESUME)):
         raise RunError(f"{run_dir} already holds a run; continue it with --resume {run_dir}, or pick another --run-name/--out")
     os.makedirs(run_dir, exist_ok=True)
     return args, ckpt, init, run_dir, dims
@@ -1117,8 +897,6 @@ def build_learner(args: Args, dims: dict):
     model = build_model(args.method, dims["obs_dim"], dims["n_actions"], cfg)
     critic = None
     if args.critic == "central":  # MAPPO's centralised value, training time only (learner.py)
-        import learner
-
         critic = learner.CentralCritic(dims["obs_dim"], cfg.enc_hid_size)
     optimizer = make_optimizer(model, args, critic)
     if compiles(args):  # the module's own forward, compiled: its parameters and state_dict stay as they are
@@ -1187,71 +965,139 @@ def restore(ckpt: Optional[dict], init: Optional[dict], args: Args, model, criti
     return progress
 
 
-def open_logs(run_dir: str, args: Args, config: dict, resumed: bool, progress: dict):
-    """config.json, progress.csv (on resume, the rows logged after the checkpoint dropped, so the CSV continues
-    exactly) and TensorBoard (x axis = training episodes). -> (csv path, SummaryWriter or None)"""
-    with open(os.path.join(run_dir, "config.json"), "w") as fh:
-        json.dump(config, fh, indent=2)
-    csv_path = os.path.join(run_dir, "progress.csv")
-    rows = []
-    if resumed and os.path.exists(csv_path):
-        with open(csv_path) as fh:
-            rows = [r for r in csv.DictReader(fh) if int(r["update"]) <= progress["updates"]]
-    with open(csv_path, "w", newline="") as fh:
-        writer = csv.DictWriter(fh, CSV_FIELDS)
-        writer.writeheader()
-        writer.writerows(rows)
-    tb = None
-    if args.tensorboard:
-        from torch.utils.tensorboard import SummaryWriter
-
-        # on resume, the events logged after the checkpoint are dropped
-        tb = SummaryWriter(run_dir, purge_step=progress["episodes"] + 1 if resumed else None)
-        tb.add_text("config", "```\n" + json.dumps(config, indent=2) + "\n```")
-    return csv_path, tb
+# ----------------------------------------------------------------------------------------------
+# progress.csv: one row per logging interval, whatever the budget.
+# ----------------------------------------------------------------------------------------------
+PROGRESS_ROWS = 1000
+"""Choice: progress.csv gets one row per log_interval = ceil(--episodes / PROGRESS_ROWS) training episodes (the
+first update to cross a multiple of it ends the row), so a 500k-episode run logs every 500 episodes (1,000 rows,
+about 0.2 MB) and a run of up to 1,000 episodes every update. TensorBoard keeps every update."""
+CSV_LAST = ("update", "episodes", "env_steps", "wall_s")  # cumulative: the row's last update's value
+CSV_SUMS = ("links_outside_range", "collect_s", "learn_s")  # counts and seconds: summed over the row's updates
+# episodes_per_s / env_steps_per_s: the row's episodes / env steps over its seconds; every other column (rates,
+# returns, losses, shares, densities, lr, ...): the mean over the row's updates weighted by the episodes each ended,
+# the weighting evaluate.py applies to the rows, so its windows over a thinned file sum the same episodes.
 
 
-def log_update(csv_path: str, tb, progress: dict, rollout: dict, losses: dict, grad_norm, lr: float,
-               timing: tuple) -> None:
-    """One progress.csv row (and its TensorBoard scalars) for the update that just ended."""
+def log_interval(episodes: int) -> int:
+    """Training episodes per progress.csv row of a run with a budget of `episodes` (PROGRESS_ROWS)."""
+    return max(1, math.ceil(episodes / PROGRESS_ROWS))
+
+
+def ends_row(before: int, episodes: int, interval: int) -> bool:
+    """Whether an update that ends at `episodes` closes the row begun after `before`: it crossed a multiple of
+    the interval (a run's last update closes its row too)."""
+    return episodes // interval > before // interval
+
+
+def thin_rows(rows: list[dict], before: dict) -> dict:
+    """One progress.csv row for consecutive updates' rows ({column: number}, CSV_FIELDS or an older run's
+    columns); before: the episodes and env_steps of the row before them (0 and 0 at a run's start)."""
+    if len(rows) == 1:
+        return dict(rows[0])
+    episodes = np.diff([before["episodes"]] + [r["episodes"] for r in rows])  # each update's episodes: the weights
+    steps = np.diff([before["env_steps"]] + [r["env_steps"] for r in rows])
+    seconds = episodes / np.array([r["episodes_per_s"] for r in rows], dtype=float)  # each update's collect + learn
+    row = {}
+    for key in rows[0]:
+        values = np.array([r[key] for r in rows], dtype=float)
+        kept = ~np.isnan(values)  # (a NaN column, obs_loss of a model without f_obs, stays NaN)
+        if key in CSV_LAST:
+            row[key] = rows[-1][key]
+        elif key in CSV_SUMS:
+            row[key] = values.sum()
+        elif key in ("episodes_per_s", "env_steps_per_s"):
+            row[key] = (episodes if key == "episodes_per_s" else steps).sum() / seconds.sum()
+        else:
+            row[key] = float(np.average(values[kept], weights=episodes[kept])) if kept.any() else float("nan")
+    return row
+
+
+def csv_cell(value) -> str:
+    """A progress.csv number: an integer as it is (update, episodes, env_steps), any other at 4 significant digits."""
+    if isinstance(value, (int, np.integer)):
+        return str(int(value))
+    return np.format_float_positional(float(value), precision=4, unique=False, fractional=False, trim="-")
+
+
+class ProgressLog:
+    """config.json, progress.csv (thinned: PROGRESS_ROWS) and TensorBoard (every update, x axis = training episodes).
+
+    The updates since the last row wait in `pending`, which travels in resume.pt: on resume, the rows written
+    after that state are dropped (a stop writes its partial row) and the pending updates come back, so a resumed
+    run writes the rows an uninterrupted one would."""
+
+    def __init__(self, run_dir: str, args: Args, config: dict, resumed: Optional[dict], progress: dict):
+        with open(os.path.join(run_dir, "config.json"), "w") as fh:
+            json.dump(config, fh, indent=2)
+        self.path, self.interval = os.path.join(run_dir, "progress.csv"), log_interval(args.episodes)
+        self.pending = list((resumed or {}).get("progress_log", {}).get("pending", []))
+        rows = []
+        if resumed and os.path.exists(self.path):
+            with open(self.path) as fh:
+                written = progress["updates"] - len(self.pending)  # the updates the file's rows may hold
+                rows = [r for r in csv.DictReader(fh) if int(r["update"]) <= written]
+        with open(self.path, "w", newline="") as fh:
+            writer = csv.DictWriter(fh, CSV_FIELDS)
+            writer.writeheader()
+            writer.writerows(rows)
+        last = rows[-1] if rows else {"episodes": 0, "env_steps": 0}
+        self.before = {k: int(float(last[k])) for k in ("episodes", "env_steps")}
+        self.tb = None
+        if args.tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            # on resume, the events logged after the checkpoint are dropped
+            self.tb = SummaryWriter(run_dir, purge_step=progress["episodes"] + 1 if resumed else None)
+            self.tb.add_text("config", "```\n" + json.dumps(config, indent=2) + "\n```")
+
+    def add(self, row: dict, last: bool) -> None:
+        """One update's row ({CSV_FIELDS: number}): its TensorBoard scalars now, its progress.csv row once the
+        interval is crossed, or at the run's `last` update."""
+        if self.tb is not None:
+            for k in CSV_FIELDS[4:]:
+                if not math.isnan(row[k]):
+                    self.tb.add_scalar(f"train/{k}", row[k], row["episodes"])
+        self.pending.append(row)
+        if last or ends_row(self.before["episodes"], row["episodes"], self.interval):
+            self.flush()
+
+    def flush(self) -> None:
+        """The pending updates as one row (thin_rows), at 4 significant digits."""
+        if self.pending:
+            row = thin_rows(self.pending, self.before)
+            with open(self.path, "a", newline="") as fh:
+                csv.DictWriter(fh, CSV_FIELDS).writerow({k: csv_cell(row[k]) for k in CSV_FIELDS})
+            self.pending, self.before = [], {k: row[k] for k in ("episodes", "env_steps")}
+
+    def state(self) -> dict:
+        """What resume.pt keeps of the log: the updates not yet in a row."""
+        return {"pending": [dict(r) for r in self.pending]}
+
+    def close(self) -> None:
+        self.flush()  # a stopped run's partial row (resume.pt still holds its updates: a resume drops the row)
+        if self.tb is not None:
+            self.tb.close()
+
+
+def update_row(progress: dict, rollout: dict, losses: dict, grad_norm, lr: float, timing: tuple) -> dict:
+    """The numbers of the update that just ended, one per CSV_FIELDS column (NaN where a method has none)."""
     t0, t1, t2 = timing
-    n = len(rollout["episodes"])
+    nan = float("nan")
     row = {"update": progress["updates"], "episodes": progress["episodes"], "env_steps": progress["env_steps"],
-           "wall_s": round(progress["wall_s"], 3), **update_stats(rollout),
-           "obs_loss": float("nan"), "clip_fraction": float("nan"), "comm_price": float("nan"), "comm_lambda": float("nan"),
+           "wall_s": progress["wall_s"], **update_stats(rollout),
+           "obs_loss": nan, "clip_fraction": nan, "comm_price": nan, "comm_lambda": nan,
            **{k: float(v.detach()) if torch.is_tensor(v) else float(v) for k, v in losses.items()},
-           "grad_norm": float(grad_norm), "lr": lr, "collect_s": round(t1 - t0, 4), "learn_s": round(t2 - t1, 4),
-           "episodes_per_s": n / (t2 - t0), "env_steps_per_s": rollout["env_steps"] / (t2 - t0)}
-    with open(csv_path, "a", newline="") as fh:
-        csv.DictWriter(fh, CSV_FIELDS).writerow({k: row[k] for k in CSV_FIELDS})
-    if tb is not None:
-        for k in CSV_FIELDS[4:]:
-            if not (isinstance(row[k], float) and math.isnan(row[k])):
-                tb.add_scalar(f"train/{k}", row[k], progress["episodes"])
+           "grad_norm": float(grad_norm), "lr": lr, "collect_s": t1 - t0, "learn_s": t2 - t1,
+           "episodes_per_s": len(rollout["episodes"]) / (t2 - t0), "env_steps_per_s": rollout["env_steps"] / (t2 - t0)}
+    return {k: row[k] for k in CSV_FIELDS}
 
 
-def train(args: Args, explicit: frozenset = frozenset()) -> int:
-    """Run (or continue) one training run; returns the process exit code."""
-    import env as env_module
-    from tqdm import tqdm
-
-    try:
-        args, ckpt, init, run_dir, dims = open_run(args, explicit)
-    except ValueError as err:  # RunError, DamagedRun, a --resume conflict, an unsupported CAV count
-        print(f"train.py: error: {err}", file=sys.stderr)
-        return EXIT_BAD_ARGS
-    problem = compile_problem(args)
-    if problem:
-        print(f"train.py: error: {problem}", file=sys.stderr)
-        return EXIT_BAD_ARGS
-    ckpt_path = os.path.join(run_dir, "checkpoint.pt")
-    torch.set_num_threads(args.learner_threads or available_cores())
-    stop = _StopRequest()  # Ctrl-C and `kill` / a scheduler's stop: the same clean path
-    previous_handlers = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    cfg, model, critic, optimizer = build_learner(args, dims)
-    reward_type = model.reward_type if args.reward == "method" else args.reward
-    max_steps = env_module.SCENARIOS[args.scenario]["max_steps"]
-    update_rule = ppo_update if args.algo == "ppo" else a2c_update
+# ----------------------------------------------------------------------------------------------
+# Main loop.
+# ----------------------------------------------------------------------------------------------
+def announce_compiling(args: Args) -> None:
+    """One stderr line before a slow first start: numba compiling the engine, torch.compile the model."""
     if args.backend == "engine":
         import engine
 
@@ -1262,29 +1108,88 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
         print(f"train.py: the first update compiles the model (torch.compile{'' if args.compile else f', the default for {args.method}'}; "
               f"--eager skips it): a minute or two the first time on a machine, seconds once PyTorch's cache holds it",
               file=sys.stderr, flush=True)
+
+
+def learn(update_rule, model, critic, optimizer, rollout: dict, reward_type: str, args: Args, progress: dict,
+          max_steps: int) -> tuple[dict, float, float]:
+    """Step 2 of an update: this update's lr, entropy weight and link price, then its update rule (learner.py:
+    one A2C step on the whole rollout, Eq. 7 + Eq. 6, or PPO's epochs over it). -> (losses, grad_norm, lr)"""
+    lr = scheduled_lr(args, progress["episodes"], progress["lr_anchor"])
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    price = progress["comm_lambda"]  # the price on links this update pays: --comm-cost, or dual ascent's
+    update_args = dataclasses.replace(args, entropy_coeff=scheduled_entropy_coeff(args, progress["episodes"]),
+                                      **({} if args.comm_target is None else {"comm_cost": price}))
+    losses, grad_norm = update_rule(model, critic, optimizer, rollout, reward_type, update_args,
+                                    progress["updates"] + 1, max_steps)
+    losses["entropy_coeff"] = update_args.entropy_coeff  # logged: --entropy-schedule's weight of this update
+    if "comm_price" in losses:
+        losses["comm_lambda"] = price
+        if args.comm_target is not None:  # dual ascent on "density <= RHO", for the next update
+            progress["comm_lambda"] = adapt_price(price, float(losses["comm_price"]), args)
+    return losses, grad_norm, lr
+
+
+def show_progress(bar, progress: dict, args: Args, episodes: list, recent: deque, seconds: float) -> None:
+    """The live progress bar: episodes so far, this update's speed, the last 100 episodes' arrival, collisions and
+    return."""
+    recent.extend(episodes)
+    bar.update(min(progress["episodes"], args.episodes) - bar.n)
+    bar.set_postfix({"ep/s": f"{len(episodes) / seconds:.1f}",
+                     "arrive%": f"{100 * np.mean([m['arrived_all'] for m in recent]):.0f}",
+                     "collide%": f"{100 * np.mean([m['collided'] for m in recent]):.0f}",
+                     "return": f"{np.mean([m['team_return'] for m in recent]):.2f}"})
+
+
+def saved_state(run_dir: str) -> Optional[str]:
+    """The file a --resume of this folder starts from (None before the first checkpoint), for the stop messages."""
+    path = resume_file(run_dir)
+    return path if os.path.exists(path) else None
+
+
+def train(args: Args, explicit: frozenset = frozenset()) -> int:
+    """Run (or continue) one training run; returns the process exit code."""
+    import env as env_module
+    from tqdm import tqdm
+
+    try:
+        args, ckpt, init, run_dir, dims = open_run(args, explicit)
+        problem = compile_problem(args)
+        if problem:
+            raise RunError(problem)
+    except ValueError as err:  # RunError, DamagedRun, a --resume conflict, an unsupported CAV count, no compiler
+        print(f"train.py: error: {err}", file=sys.stderr)
+        return EXIT_BAD_ARGS
+    torch.set_num_threads(args.learner_threads or available_cores())
+    stop = _StopRequest()  # Ctrl-C and `kill` / a scheduler's stop: the same clean path
+    previous_handlers = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    cfg, model, critic, optimizer = build_learner(args, dims)
+    reward_type = model.reward_type if args.reward == "method" else args.reward
+    max_steps = env_module.SCENARIOS[args.scenario]["max_steps"]
+    update_rule = ppo_update if args.algo == "ppo" else a2c_update
+    announce_compiling(args)
     envs = make_envs(args)  # the B streams; every update starts each one at a fresh episode
     progress = restore(ckpt, init, args, model, critic, optimizer, envs)
     config = {"args": dataclasses.asdict(args), "model_config": dataclasses.asdict(cfg), **dims,
               "model_class": ".".join(METHODS[args.method]), "reward_type": reward_type, "torch": torch.__version__}
-    csv_path, tb = open_logs(run_dir, args, config, ckpt is not None, progress)
+    log = ProgressLog(run_dir, args, config, ckpt, progress)
 
-    def checkpoint_payload() -> dict:
+    def run_state() -> dict:  # what resume.pt holds; checkpoint.pt gets its policy_checkpoint (save_run)
         return {"model": model.state_dict(), "optimizer": optimizer.state_dict(), "config": dataclasses.asdict(args),
                 **({} if critic is None else {"critic": critic.state_dict()}),
                 "model_config": dataclasses.asdict(cfg), "method": args.method, **dims, "episodes": progress["episodes"],
-                "progress": {k: (list(v) if isinstance(v, list) else v) for k, v in progress.items()}, "rng": rng_states()}
+                "progress": {k: (list(v) if isinstance(v, list) else v) for k, v in progress.items()}, "rng": rng_states(),
+                "progress_log": log.state()}
 
     recent = deque(maxlen=100)  # episode metrics for the live progress bar
     bar = tqdm(total=args.episodes, initial=min(progress["episodes"], args.episodes), unit="ep", dynamic_ncols=True,
                desc=f"{args.scenario}/{args.method}/s{args.seed}")
     start, start_wall = time.time(), progress["wall_s"]
-    last_ckpt_episodes = progress["episodes"]
-    in_update, status = False, 0
+    saved_episodes, in_update, status = progress["episodes"], False, 0
     try:
         while progress["episodes"] < args.episodes:
             # 1. Collect: the B streams in lockstep, whole episodes until each has batch_size steps.
-            t0 = time.time()
-            in_update = True
+            t0, in_update = time.time(), True
             model.train()
             update_seed = np.random.SeedSequence([args.seed, UPDATE_WORD, progress["updates"]]).generate_state(1)[0]
             torch.manual_seed(int(update_seed))  # this update's sampling (actions, Gumbel noise, channel)
@@ -1295,65 +1200,49 @@ def train(args: Args, explicit: frozenset = frozenset()) -> int:
             t1 = time.time()
 
             # 2. Learn: one A2C step on the whole rollout (Eq. 7 + Eq. 6), or PPO's epochs over it.
-            lr = scheduled_lr(args, progress["episodes"], progress["lr_anchor"])
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-            price = progress["comm_lambda"]  # the price on links this update pays: --comm-cost, or dual ascent's
-            update_args = dataclasses.replace(args, entropy_coeff=scheduled_entropy_coeff(args, progress["episodes"]),
-                                              **({} if args.comm_target is None else {"comm_cost": price}))
-            losses, grad_norm = update_rule(model, critic, optimizer, rollout, reward_type, update_args,
-                                            progress["updates"] + 1, max_steps)
-            losses["entropy_coeff"] = update_args.entropy_coeff  # logged: --entropy-schedule's weight of this update
-            if "comm_price" in losses:
-                losses["comm_lambda"] = price
-                if args.comm_target is not None:  # dual ascent on "density <= RHO", for the next update
-                    progress["comm_lambda"] = adapt_price(price, float(losses["comm_price"]), args)
+            losses, grad_norm, lr = learn(update_rule, model, critic, optimizer, rollout, reward_type, args, progress,
+                                          max_steps)
             progress.update(updates=progress["updates"] + 1, episodes=progress["episodes"] + len(episodes),
                             env_steps=progress["env_steps"] + rollout["env_steps"],
                             stream_episodes=envs.episode_index.tolist(),  # each stream's next, unplayed episode
                             episodes_started=int(envs._episodes_started), wall_s=start_wall + time.time() - start)
             t2 = time.time()
 
-            # 3. Log: CSV row, TensorBoard scalars, progress bar.
-            log_update(csv_path, tb, progress, rollout, losses, grad_norm, lr, (t0, t1, t2))
+            # 3. Log: progress.csv (one row per interval), TensorBoard scalars, progress bar.
+            log.add(update_row(progress, rollout, losses, grad_norm, lr, (t0, t1, t2)),
+                    last=progress["episodes"] >= args.episodes)
             del rollout, losses  # the rollout's autograd graph
             in_update = False  # only now is the update complete, logs included: a checkpoint may record it
             stop.check()
-            recent.extend(episodes)
-            bar.update(min(progress["episodes"], args.episodes) - bar.n)
-            bar.set_postfix({"ep/s": f"{len(episodes) / (t2 - t0):.1f}",
-                             "arrive%": f"{100 * np.mean([m['arrived_all'] for m in recent]):.0f}",
-                             "collide%": f"{100 * np.mean([m['collided'] for m in recent]):.0f}",
-                             "return": f"{np.mean([m['team_return'] for m in recent]):.2f}"})
+            show_progress(bar, progress, args, episodes, recent, t2 - t0)
 
-            # 4. Checkpoint every `checkpoint_every` episodes.
-            if progress["episodes"] // args.checkpoint_every > last_ckpt_episodes // args.checkpoint_every:
-                save_checkpoint(ckpt_path, checkpoint_payload())
-                last_ckpt_episodes = progress["episodes"]
-        save_checkpoint(ckpt_path, checkpoint_payload())
+            # 4. Checkpoint every `checkpoint_every` episodes: resume.pt, then the policy-only checkpoint.pt.
+            if progress["episodes"] // args.checkpoint_every > saved_episodes // args.checkpoint_every:
+                save_run(run_dir, run_state())
+                saved_episodes = progress["episodes"]
+        save_run(run_dir, run_state())
     except NonFiniteLoss as err:
         bar.close()
         print(f"\ntrain.py: stopping: {err}. The model was not updated; the last good checkpoint "
-              f"({ckpt_path if os.path.exists(ckpt_path) else 'none written yet'}) is kept. "
-              f"Try a lower --lr or --max-grad-norm.", file=sys.stderr)
+              f"({saved_state(run_dir) or 'none written yet'}) is kept. Try a lower --lr or --max-grad-norm.",
+              file=sys.stderr)
         status = EXIT_NONFINITE
     except KeyboardInterrupt:
         bar.close()
         if not in_update:  # between updates the state is consistent: save it so --resume continues from here
-            save_checkpoint(ckpt_path, checkpoint_payload())
-            last_ckpt_episodes = progress["episodes"]
+            save_run(run_dir, run_state())
+            saved_episodes = progress["episodes"]
         # A second signal mid-update leaves `progress` ahead of the file: name what --resume will really start from.
-        saved = (f"checkpoint {ckpt_path} holds {last_ckpt_episodes} episodes" if os.path.exists(ckpt_path)
-                 else "no checkpoint written yet")
-        print(f"\ntrain.py: interrupted at {progress['episodes']} episodes; {saved} "
+        saved = saved_state(run_dir)
+        held = f"checkpoint {saved} holds {saved_episodes} episodes" if saved else "no checkpoint written yet"
+        print(f"\ntrain.py: interrupted at {progress['episodes']} episodes; {held} "
               f"(continue with --resume {run_dir})", file=sys.stderr)
         status = EXIT_INTERRUPTED
     finally:
         bar.close()
         for sig, handler in previous_handlers.items():
             signal.signal(sig, handler)
-        if tb is not None:
-            tb.close()
+        log.close()
     if status == 0:
         print(f"done: {progress['episodes']} episodes, {progress['env_steps']} env steps in {progress['wall_s']:.0f} s; "
               f"run folder {run_dir}")

@@ -12,7 +12,8 @@ import torch.nn.functional as F
 import channel
 import train
 from baselines import MAGIC, IC3Net, CommNet, NoComm
-from intnet import IntNet, IntNetConfig, comm_range_graph, masked_mean_messages, replayed, sample_categorical
+from intnet import IntNet, IntNetConfig, comm_range_graph, masked_mean_messages, sample_categorical
+from learner import replayed
 from conftest import full_range, run_steps
 
 A, O = 5, 13
@@ -162,6 +163,7 @@ def test_gat_reads_old_sender_features_on_links_and_its_own_current_ones_on_the_
     """Eq. (5) with a delayed channel, by hand: e_ij = LeakyReLU(a^T [W h_i || W s_j]) for a link
     j -> i carrying the old s_j, e_ii = LeakyReLU(a^T [W h_i || W h_i]); h'_i = sum_j alpha_ij W s_j +
     alpha_ii W h_i. With s = h it is the undelayed Eq. (5)."""
+    from channel import delayed_gat_attention
     from intnet import gat_attention
 
     g = torch.Generator().manual_seed(0)
@@ -169,7 +171,7 @@ def test_gat_reads_old_sender_features_on_links_and_its_own_current_ones_on_the_
     h, s = torch.randn(N, Fi, generator=g), torch.randn(N, Fi, generator=g)
     W, a = torch.randn(Fi, Fo, generator=g), torch.randn(2 * Fo, generator=g)
     adj = torch.tensor([[0, 1, 1, 0], [1, 0, 0, 0], [0, 0, 0, 0], [1, 1, 1, 0]], dtype=torch.float32)
-    out, alpha = gat_attention(h, W, a, adj, senders=s)
+    out, alpha = delayed_gat_attention(h, W, a, adj, senders=s)
     for i in range(N):
         hood = [j for j in range(N) if j == i or adj[i, j] > 0]
         feats = {j: (h[i] if j == i else s[j]) @ W for j in hood}
@@ -178,7 +180,7 @@ def test_gat_reads_old_sender_features_on_links_and_its_own_current_ones_on_the_
         assert torch.allclose(alpha[i, hood], weights, atol=1e-6) and float(alpha[i].sum()) == pytest.approx(1.0)
         assert torch.allclose(out[i], sum(w * feats[j] for w, j in zip(weights, hood)), atol=1e-5)
     undelayed, _ = gat_attention(h, W, a, adj)
-    assert torch.allclose(gat_attention(h, W, a, adj, senders=h)[0], undelayed, atol=1e-6)
+    assert torch.allclose(delayed_gat_attention(h, W, a, adj, senders=h)[0], undelayed, atol=1e-6)
 
 
 @pytest.mark.parametrize("method,lag", [("intnet", 0), ("magic", 0), ("commnet", 1)])

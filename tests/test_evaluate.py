@@ -16,6 +16,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import evaluate  # noqa: E402
+import report  # noqa: E402
 import train  # noqa: E402
 
 TINY = ["--scenario", "intersection", "--batch-size", "10", "--episodes", "3", "--no-tensorboard"]
@@ -203,7 +204,7 @@ def test_bootstrap_ci_resamples_seeds_then_episodes_within_strata():
 def test_table1_cells_and_csv_carry_the_ci_and_the_mean_over_the_paper_scenarios(tmp_path):
     results = [fake_result(sc, "intnet", s, a) for sc, rates in (("highway", (90.0, 70.0)), ("intersection", (60.0, 60.0)),
                                                                   ("merge", (30.0, 50.0))) for s, a in enumerate(rates)]
-    evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)))
+    report.make_tables(results, evaluate.Args(results=str(tmp_path)))
     with open(tmp_path / "table1_arrival.csv") as fh:
         rows = {r["scenario"]: r for r in csv.DictReader(fh) if r["method"] == "intnet"}
     hw = rows["highway"]
@@ -250,7 +251,7 @@ def test_learned_cell_that_does_not_beat_the_best_constant_is_flagged(tmp_path):
     args = evaluate.Args(results=str(tmp_path))
     results = [fake_result("highway", "nocomm", 0, 92.0), fake_result("highway", "intnet", 0, 100.0),
                {**fake_result("highway", "magic", 0, 100.0), "env_version": "v1"}]
-    evaluate.make_tables(results, args, refs)
+    report.make_tables(results, args, refs)
     table1 = (tmp_path / "table1_arrival.md").read_text()
     row = lambda label: next(line for line in table1.splitlines() if line.startswith(f"| {label}"))  # noqa: E731
     assert row("No Comm").split("|")[2].strip() == "92.0 [86.0, 97.0] (n=1) †"  # one seed: the episodes' CI only
@@ -275,7 +276,7 @@ def test_table1_runs_lists_each_learned_run_beside_the_best_constant_and_the_rul
     flat = {**fake_result("merge", "nocomm", 0, 13.0), "late_train_arrival": 40.2, "entropy": 0.01, "explained_variance": 0.5,
             "discounted_team_return": 3.6, **shares, "share_LANE_LEFT": 1.0}
     other = fake_result("merge", "intnet", 0, 90.0, horizon=4)  # not a main-setting run: not listed
-    evaluate.make_tables([learned, flat, other], evaluate.Args(results=str(tmp_path)), refs)
+    report.make_tables([learned, flat, other], evaluate.Args(results=str(tmp_path)), refs)
     rows = [line for line in (tmp_path / "table1_runs.md").read_text().splitlines() if line.startswith("| Lane Merging")]
     assert rows == [
         "| Lane Merging | No Comm | 0 | 1,000 | 13 † | 40 | 87 | 3.60 | 0.01 | 0.50 | 1.00 / 0.00 / 0.00 / 0.00 / 0.00 |",
@@ -292,7 +293,7 @@ def test_runs_md_lists_every_run_with_its_training_settings(tmp_path):
     settings = dict(lr=1e-3, lr_schedule="linear", batch_size=25, streams=16, advantage_norm=True, entropy_coeff=0.05, value_coeff=0.01,
                     gamma=0.9, reward="method", updates=506)
     results = [{**fake_result("merge", "nocomm", 0, 67.0), **settings}, fake_result("merge", "intnet", 0, 12.0)]
-    evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)))
+    report.make_tables(results, evaluate.Args(results=str(tmp_path)))
     rows = [line for line in (tmp_path / "runs.md").read_text().splitlines() if line.startswith("| merge__")]
     assert rows[0].startswith("| merge__nocomm__0 | 0.001 linear | 25 | 16 | yes | 0.05 | 0.01 | 0.9 | method | 1,000 | 506 | 67 | 33 |")
     assert rows[1].startswith("| merge__intnet__0 | - | - | - | - | - | - | - | - | 1,000 | - | 12 | 88 |")  # settings unknown
@@ -319,7 +320,7 @@ def test_constant_twin_names_the_constant_action_a_run_drives_like(tmp_path):
     elsewhere = {**fake_result("intersection", "ic3net", 2, 6.0, n_agents=8), "per_episode": episodes(returns)}
     assert evaluate.constant_twin(twin, refs[("intersection", 6)]) == ("FASTER", 98, 100)
     assert evaluate.constant_twin(longer, refs[("intersection", 6)]) == ("none", 0, 100)  # the steps count
-    evaluate.make_tables([twin, longer, elsewhere], evaluate.Args(results=str(tmp_path)), refs)
+    report.make_tables([twin, longer, elsewhere], evaluate.Args(results=str(tmp_path)), refs)
     rows = [line for line in (tmp_path / "runs.md").read_text().splitlines() if line.startswith("| intersection__")]
     assert [row.rsplit("|", 2)[1].strip() for row in rows] == ["FASTER 98/100", "none 0/100", "-"]  # n = 8: no refs
     with open(tmp_path / "runs.csv") as fh:
@@ -347,7 +348,7 @@ def test_figures_draw_the_best_constant_and_the_rule_beside_the_learned_points(t
     results = [fake_result("merge", "intnet", 0, 80.0, horizon=h) for h in (1, 2)]
     results += [fake_result("intersection", "ic3net", 0, a, n_agents=n) for n, a in ((2, 90.0), (6, 6.0))]
     before = set(plt.get_fignums())
-    evaluate.plot_bars(results, evaluate.Args(results=str(tmp_path)), refs)
+    report.plot_bars(results, evaluate.Args(results=str(tmp_path)), refs)
     fig6b, fig8 = [plt.figure(k) for k in sorted(set(plt.get_fignums()) - before)]
     lines = {line.get_label(): (list(line.get_xdata()), list(line.get_ydata()), line.get_linestyle())
              for line in fig8.axes[0].lines if not line.get_label().startswith("_")}
@@ -366,7 +367,7 @@ def test_tables_are_built_from_whatever_runs_exist(tmp_path):
     results += [fake_result("intersection", "intnet", 0, 70.0, scheduler=False, density=1.0)]
     results += [fake_result("intersection", "ic3net", 0, 60.0, n_agents=8)]
     args = evaluate.Args(results=str(tmp_path))
-    evaluate.make_tables(results, args)
+    report.make_tables(results, args)
     with open(tmp_path / "table1_arrival.csv") as fh:
         cell = next(r for r in csv.DictReader(fh) if r["method"] == "intnet" and r["scenario"] == "merge")
     assert float(cell["mean"]) == 85.0 and np.isclose(float(cell["std"]), np.std([90, 80], ddof=1))
@@ -395,7 +396,7 @@ def test_late_training_arrival_weights_the_last_updates_by_their_episodes():
 
 
 def test_budgets_print_exactly_below_10k():
-    assert [evaluate.budget_text(n) for n in (528, 2179, 9999, 10_000, 100_015)] == ["528", "2,179", "9,999", "10k", "100k"]
+    assert [report.budget_text(n) for n in (528, 2179, 9999, 10_000, 100_015)] == ["528", "2,179", "9,999", "10k", "100k"]
 
 
 def test_arrival_onset_is_the_first_block_of_training_episodes_that_arrives():
@@ -420,14 +421,14 @@ def test_fig7_moments_entering_and_leaving():
         for i, j in pairs[:k]:
             comm[t, i, j] = True
     episode = {"comm_mask": comm, "adjacency": np.zeros((6, 2, 3, 3), dtype=bool)}
-    assert evaluate.communication_moments(episode) == (1, 4)
+    assert report.communication_moments(episode) == (1, 4)
 
 
 def claims_results():
     """Three seeds of every cell, made so that each of the paper's five claims holds."""
     arrivals = {"nocomm": (60, 60, 10), "ic3net": (55, 70, 20), "commnet": (50, 40, 30), "magic": (70, 75, 60),
                 "intnet": (95, 90, 92)}
-    results = [fake_result(sc, m, s, a) for m, rates in arrivals.items() for sc, a in zip(evaluate.PAPER_SCENARIOS, rates)
+    results = [fake_result(sc, m, s, a) for m, rates in arrivals.items() for sc, a in zip(report.PAPER_SCENARIOS, rates)
                for s in (0, 1, 2)]
     for n, (ours, theirs) in {2: (0, 0), 6: (3, 9), 8: (4, 12), 10: (5, 16)}.items():  # n = 4: Table I's runs
         results += [{**fake_result("intersection", m, s, 100.0 - c, n_agents=n), "collision_rate": c}
@@ -440,7 +441,7 @@ def claims_results():
 
 
 def claim_verdicts(results, tmp_path):
-    evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)))
+    report.make_tables(results, evaluate.Args(results=str(tmp_path)))
     claims = [line for line in (tmp_path / "paper_comparison.md").read_text().splitlines() if "**" in line]
     assert len(claims) == 5
     return [line.rsplit("|", 2)[1].strip() for line in claims]
@@ -448,7 +449,7 @@ def claim_verdicts(results, tmp_path):
 
 def test_paper_comparison_puts_each_cell_beside_the_paper(tmp_path):
     """paper_comparison.md: ours, our budget, the paper's value as printed and the difference, per cell."""
-    evaluate.make_tables(claims_results(), evaluate.Args(results=str(tmp_path)))
+    report.make_tables(claims_results(), evaluate.Args(results=str(tmp_path)))
     text = (tmp_path / "paper_comparison.md").read_text()
     row = next(line for line in text.splitlines() if line.startswith("| Highway | IntNet (Ours) |"))
     assert row.startswith("| Highway | IntNet (Ours) | 95.0 ± 0.0 [") and row.endswith("(n=3) | 1,000 | 97.1 ± 2.6 | -2.1 |")
@@ -506,9 +507,9 @@ def test_a_tie_with_the_merge_counts_as_the_merge_lowest(tmp_path):
 
 
 def test_paper_comparison_verdicts_are_provisional_or_missing_without_three_seeds(tmp_path):
-    results = [fake_result(sc, m, 0, 90.0 if m == "intnet" else 50.0) for m in evaluate.METHOD_ORDER
-               for sc in evaluate.PAPER_SCENARIOS]
-    evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)))
+    results = [fake_result(sc, m, 0, 90.0 if m == "intnet" else 50.0) for m in report.METHOD_ORDER
+               for sc in report.PAPER_SCENARIOS]
+    report.make_tables(results, evaluate.Args(results=str(tmp_path)))
     claims = [line for line in (tmp_path / "paper_comparison.md").read_text().splitlines() if "**" in line]
     assert claims[0].endswith("| **supported** (provisional: 1 seed) |")
     assert claims[1].endswith("| **supported** (provisional: 1 seed) |")   # 50 everywhere: a tie counts
@@ -532,7 +533,7 @@ def test_table3_carries_the_intersections_best_constant_and_the_rule(tmp_path):
     refs = {("intersection", 4): {"constant:IDLE": fake_reference("constant:IDLE", 31.0, "intersection"),
                                   "constant:FASTER": fake_reference("constant:FASTER", 22.0, "intersection"),
                                   "rule": fake_reference("rule", 99.0, "intersection")}}
-    evaluate.make_tables([fake_result("intersection", "intnet", 0, 70.0)], evaluate.Args(results=str(tmp_path)), refs)
+    report.make_tables([fake_result("intersection", "intnet", 0, 70.0)], evaluate.Args(results=str(tmp_path)), refs)
     table3 = (tmp_path / "table3_scheduler.md").read_text()
     assert "| *always IDLE* | - | - | - | 31.0 |" in table3 and "| *rule (privileged)* | - | - | - | 99.0 |" in table3
     assert "always FASTER" not in table3
@@ -588,7 +589,7 @@ def test_a_price_on_links_keeps_its_runs_out_of_the_papers_cells_and_gives_them_
     results += [priced(fake_result("intersection", "intnet", s, a, density=d), 1e-3)
                 for s, a, d in ((0, 40.0, 0.2), (1, 50.0, 0.4))]
     results += [priced(fake_result("intersection", "intnet", 0, 60.0, density=0.8), 1e-4)]
-    evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)))
+    report.make_tables(results, evaluate.Args(results=str(tmp_path)))
     table3 = (tmp_path / "table3_scheduler.md").read_text()
     assert "| Scheduler | 1.00 ± 0.00 " in table3  # the two unpriced runs only
     rows = [line for line in table3.splitlines() if line.startswith("| Scheduler, price")]
@@ -608,13 +609,13 @@ def test_a_density_target_is_a_setting_of_its_own_whatever_price_it_starts_from(
                target(fake_result("intersection", "intnet", 1, 60.0, density=0.5), 0.4, 1e-3),
                target(fake_result("intersection", "intnet", 0, 20.0, density=0.0), 0.4, 1e-4),
                priced(fake_result("intersection", "intnet", 0, 30.0, density=0.0), 1e-3)]
-    evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)))
+    report.make_tables(results, evaluate.Args(results=str(tmp_path)))
     table3 = (tmp_path / "table3_scheduler.md").read_text()
     labels = [line.split(" | ")[0] for line in table3.splitlines() if line.startswith("| Scheduler")]
     assert labels == ["| Scheduler", "| Scheduler, price 0.001", "| Scheduler, density target 0.4 (step 0.0001)",
                       "| Scheduler, density target 0.4 (step 0.001)"]
     assert "| Scheduler | 1.00 (n=1) " in table3 and "| 0.45 ± 0.07 " in table3 and "55.0 ± 7.1" in table3
-    assert [p["setting"] for p in evaluate.bandwidth_points(results)][-2:] == [
+    assert [p["setting"] for p in report.bandwidth_points(results)][-2:] == [
         "IntNet, density target 0.4 (step 0.0001)", "IntNet, density target 0.4 (step 0.001)"]
 
 
@@ -625,15 +626,15 @@ def test_the_bandwidth_curve_runs_from_no_comm_at_density_0_to_no_scheduler_at_1
                priced(fake_result("intersection", "intnet", 0, 40.0, density=0.1), 3e-3),
                priced(fake_result("intersection", "intnet", 1, 60.0, density=0.5), 3e-3),
                fake_result("merge", "intnet", 0, 90.0, density=0.3)]  # another scenario: not a point
-    points = evaluate.bandwidth_points(results)
+    points = report.bandwidth_points(results)
     assert [p["setting"] for p in points] == ["No-Comm", "IntNet, price 0", "IntNet, price 0.003", "IntNet, no scheduler"]
     assert [p["density_mean"] for p in points] == [0.0, 0.9, pytest.approx(0.3), 1.0]
     assert points[2]["arrival_mean"] == 50.0 and points[2]["n_seeds"] == 2 and points[2]["seeds"] == "0 1"
-    written = evaluate.plot_bandwidth(results, evaluate.Args(results=str(tmp_path)))
+    written = report.plot_bandwidth(results, evaluate.Args(results=str(tmp_path)))
     assert [os.path.basename(w) for w in written] == ["fig_bandwidth.png", "fig_bandwidth.csv"]
     with open(tmp_path / "fig_bandwidth.csv") as fh:
         assert [r["setting"] for r in csv.DictReader(fh)] == [p["setting"] for p in points]
-    assert evaluate.plot_bandwidth(results[:1], evaluate.Args(results=str(tmp_path / "none"))) == []  # no IntNet run
+    assert report.plot_bandwidth(results[:1], evaluate.Args(results=str(tmp_path / "none"))) == []  # no IntNet run
 
 
 def test_a_slimmed_run_evaluates_as_before_from_its_re_keyed_cache_and_refuses_to_resume(runs_dir, evaluated, tmp_path):
@@ -740,18 +741,18 @@ def test_table2_is_drawn_on_the_runs_intersection_variant_when_no_table_iv_run_e
     results = [fake_result("intersection-hdv0", "intnet", s, a, n_agents=6) for s, a in ((0, 70.0), (1, 50.0))]
     results += [fake_result("intersection-hdv0", "ic3net", 0, 20.0, n_agents=6)]
     refs = {("intersection-hdv0", 6): {"rule": fake_reference("rule", 99.0, "intersection-hdv0")}}
-    evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)), refs)
+    report.make_tables(results, evaluate.Args(results=str(tmp_path)), refs)
     table2 = (tmp_path / "table2_scalability.md").read_text()
     assert "0 HDVs (variant)" in table2.splitlines()[0]
     row6 = next(line for line in table2.splitlines() if line.startswith("| 6 |"))
     assert row6 == "| 6 | 40.0 ± 14.1 (n=2) | 60.0 ± 14.1 [45.5, 74.0] (n=2) | 80.0 (n=1) | 20.0 [13.0, 28.0] (n=1) | 1 (99) |"
     assert "intnet/n=6" not in table2 and "intnet/n=4" in table2
-    evaluate.make_tables(results + [fake_result("intersection", "intnet", 0, 60.0, n_agents=6)],
-                         evaluate.Args(results=str(tmp_path)), refs)
+    report.make_tables(results + [fake_result("intersection", "intnet", 0, 60.0, n_agents=6)],
+                       evaluate.Args(results=str(tmp_path)), refs)
     table2 = (tmp_path / "table2_scalability.md").read_text()
     assert "| 6 | 40.0 (n=1)" in table2 and "not in this table (runs.md lists them): intersection-hdv0" in table2
     with pytest.raises(SystemExit, match="mix intersection variants"):
-        evaluate.table2_scenario(results + [fake_result("intersection-hdv1", "intnet", 0, 60.0, n_agents=6)])
+        report.table2_scenario(results + [fake_result("intersection-hdv1", "intnet", 0, 60.0, n_agents=6)])
 
 
 def test_tables_i_and_iii_take_the_runs_intersection_variant_when_no_table_iv_run_exists(tmp_path):
@@ -764,7 +765,7 @@ def test_tables_i_and_iii_take_the_runs_intersection_variant_when_no_table_iv_ru
     refs = {("intersection-hdv0", 4): {"rule": fake_reference("rule", 100.0, "intersection-hdv0"),
                                        "constant:IDLE": fake_reference("constant:IDLE", 31.0, "intersection-hdv0")},
             ("intersection", 4): {"rule": fake_reference("rule", 99.0, "intersection")}}
-    evaluate.make_tables(results, evaluate.Args(results=str(tmp_path)), refs)
+    report.make_tables(results, evaluate.Args(results=str(tmp_path)), refs)
     table1 = (tmp_path / "table1_arrival.md").read_text().splitlines()
     header = table1[2]
     assert "Intersection, 0 HDVs (variant)" in header
@@ -776,7 +777,7 @@ def test_tables_i_and_iii_take_the_runs_intersection_variant_when_no_table_iv_ru
     assert "0 HDVs (variant)" in table3.splitlines()[0] and "missing runs: none" in table3
     assert "| No Scheduler | 0.50 (n=1) | 3152 (n=1) | 1000 (n=1) | 90.0" in table3
     assert "| Scheduler |" in table3 and "| 96.0 ± 2.8" in table3.split("| Scheduler |")[1].splitlines()[0]
-    evaluate.make_tables(results + [fake_result("intersection", "nocomm", 0, 55.0)], evaluate.Args(results=str(tmp_path)), refs)
+    report.make_tables(results + [fake_result("intersection", "nocomm", 0, 55.0)], evaluate.Args(results=str(tmp_path)), refs)
     table1 = (tmp_path / "table1_arrival.md").read_text()
     assert "| Intersection |" in table1 and "not in this table (runs.md lists them): intersection-hdv0" in table1
 
@@ -811,7 +812,7 @@ def test_compare_with_places_each_cell_against_the_other_interval(tmp_path):
                         ("ic3net", "merge", "", "", "", "")],  # a cell without runs is not compared
                  [("merge", "nocomm", 0, 69, 30, 5.1), ("merge", "intnet", 0, 85, 14, 6.0), ("merge", "magic", 0, 92, 8, 6.2),
                   ("merge", "commnet", 0, 75, 25, 5.5), ("merge", "rule", "", 97, 0, 6.03)])
-    text = evaluate.compare_table1(str(here), str(there / "table1_arrival.csv"))
+    text = report.compare_table1(str(here), str(there / "table1_arrival.csv"))
     with open(here / "comparison.csv") as fh:
         verdicts = {r["method"]: r["verdict"] for r in csv.DictReader(fh)}
     assert verdicts == {"nocomm": "below", "intnet": "inside", "magic": "above", "commnet": "no cell there"}
@@ -825,7 +826,7 @@ def test_compare_with_refuses_tables_of_other_test_episodes(tmp_path):
     write_table1(there, [("nocomm", "merge", 80, 70, 90, "0 1 2")], [("merge", "rule", "", 97, 0, 6.03)])
     write_table1(here, [("nocomm", "merge", 80, "", "", "0")], [("merge", "rule", "", 93, 0, 5.9)])
     with pytest.raises(ValueError, match="not played on the same test episodes"):
-        evaluate.compare_table1(str(here), str(there / "table1_arrival.csv"))
+        report.compare_table1(str(here), str(there / "table1_arrival.csv"))
     with pytest.raises(SystemExit):
         evaluate.parse_args(["--runs", str(tmp_path), "--compare-with", str(there / "table1_runs.csv")])
     with pytest.raises(SystemExit):  # the table compared against would be rewritten by this evaluation

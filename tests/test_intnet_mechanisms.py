@@ -228,14 +228,15 @@ def test_nothing_of_an_agent_outside_the_graph_reaches_f_obs_inputs(case):
 def test_communication_price_is_the_graph_density_and_lowers_it_through_the_straight_through_estimator():
     """--comm-cost: the price is links used / links possible (Table III's density), and gradient steps on it
     alone close links: it reaches the schedulers' logits through the straight-through estimator."""
+    import channel
     import intnet
 
     allowed = torch.ones(1, 3, 3) - torch.eye(3)
     half = allowed.clone()
     half[0, 0, 1] = half[0, 1, 0] = half[0, 2, 0] = 0.0  # 3 of 6 links open in one graph, all 6 in the other
-    usage = intnet.link_usage([half, allowed], allowed)
-    assert usage.tolist() == [[9.0, 12.0]] and intnet.communication_price(usage[:, None]).item() == 0.75
-    assert intnet.communication_price(torch.zeros(1, 1, 2)).item() == 0.0  # no possible link: no price
+    usage = channel.link_usage([half, allowed], allowed)
+    assert usage.tolist() == [[9.0, 12.0]] and channel.communication_price(usage[:, None]).item() == 0.75
+    assert channel.communication_price(torch.zeros(1, 1, 2)).item() == 0.0  # no possible link: no price
 
     torch.manual_seed(0)
     B, N, O = 8, 4, 12
@@ -245,7 +246,7 @@ def test_communication_price_is_the_graph_density_and_lowers_it_through_the_stra
     densities = []
     for _ in range(30):
         out, _ = model(obs, model.initial_state(B, N), comm, active, greedy=True)
-        price = intnet.communication_price(out.link_usage[:, None])
+        price = channel.communication_price(out.link_usage[:, None])
         densities.append(price.item())
         optimizer.zero_grad()
         price.backward()

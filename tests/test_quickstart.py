@@ -67,20 +67,23 @@ def test_default_results_folder_sits_in_the_runs_folder():
 
 
 def test_a_damaged_run_folder_gets_one_line_from_resume_and_evaluate_skips_it(tmp_path):
-    """A truncated checkpoint.pt: train.py --resume and evaluate.py name the file and what to do in one line;
-    evaluate.py skips that run (and one whose config.json is unreadable) and evaluates the others."""
+    """A truncated resume.pt (what --resume reads) and checkpoint.pt (what evaluate.py reads): train.py --resume and
+    evaluate.py name the file and what to do in one line; evaluate.py skips that run (and one whose config.json is
+    unreadable) and evaluates the others."""
     tiny = [sys.executable, "train.py", "--scenario", "intersection", "--method", "nocomm", *TINY_TRAIN]
     for seed in ("0", "1", "2"):
         result = subprocess.run([*tiny, "--seed", seed, "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
                                 timeout=300)
         assert result.returncode == 0, result.stderr
-    damaged = tmp_path / "intersection__nocomm__1" / "checkpoint.pt"
-    damaged.write_bytes(damaged.read_bytes()[:1000])
+    damaged, damaged_state = (tmp_path / "intersection__nocomm__1" / name for name in ("checkpoint.pt", "resume.pt"))
+    for path in (damaged, damaged_state):
+        path.write_bytes(path.read_bytes()[:1000])
     (tmp_path / "intersection__nocomm__2" / "config.json").write_text('{"args": {"scen')
     resume = subprocess.run([sys.executable, "train.py", "--resume", str(damaged.parent), "--episodes", "8"], cwd=ROOT,
                             capture_output=True, text=True, timeout=120)
     assert resume.returncode == 2 and "Traceback" not in resume.stderr
-    assert len(resume.stderr.strip().splitlines()) == 1 and str(damaged) in resume.stderr and "retrain" in resume.stderr
+    assert len(resume.stderr.strip().splitlines()) == 1
+    assert str(damaged_state) in resume.stderr and "retrain" in resume.stderr
     result = subprocess.run([sys.executable, "evaluate.py", "--runs", str(tmp_path), "--no-references", *TINY_EVAL],
                             cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0 and "Traceback" not in result.stderr, result.stderr[-2000:]

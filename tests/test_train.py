@@ -22,6 +22,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+import learner  # noqa: E402
 import train  # noqa: E402
 
 TINY = ["--scenario", "intersection", "--batch-size", "10", "--streams", "2", "--no-tensorboard"]
@@ -97,14 +98,20 @@ def short_run(tmp_path_factory):
 
 
 def test_run_folder_contents(short_run):
-    assert {"config.json", "progress.csv", "checkpoint.pt"} <= set(os.listdir(short_run))
+    assert {"config.json", "progress.csv", "checkpoint.pt", "resume.pt"} <= set(os.listdir(short_run))
     assert any(f.startswith("events.out.tfevents") for f in os.listdir(short_run))
     config = json.loads((short_run / "config.json").read_text())
     assert config["args"]["batch_size"] == 10 and config["model_config"]["horizon"] == 2 and config["args"]["streams"] == 2
     assert config["args"]["backend"] == "engine"
-    ckpt = train.load_checkpoint(str(short_run))
-    assert {"model", "optimizer", "config", "episodes", "rng", "progress"} <= set(ckpt)
+    # checkpoint.pt: the policy (weights, config, counters), what evaluate.py reads; resume.pt: the whole run state
+    ckpt, state = train.load_checkpoint(str(short_run)), train.load_checkpoint(str(short_run / "resume.pt"))
+    assert ckpt["policy_only"] and not set(train.RESUME_ONLY) & set(ckpt)
+    assert {"model", "config", "episodes", "progress", "model_config", "method"} <= set(ckpt)
+    assert {"model", "optimizer", "config", "episodes", "rng", "progress", "progress_log"} <= set(state)
+    assert same_params(ckpt["model"], state["model"]) and ckpt["progress"] == state["progress"]
     assert ckpt["episodes"] >= 4 and ckpt["config"]["method"] == "intnet"
+    assert train.resume_file(str(short_run)) == str(short_run / "resume.pt")
+    assert train.resume_file(str(short_run / "checkpoint.pt")) == str(short_run / "resume.pt")
     rows = read_rows(short_run)
     assert int(rows[-1]["episodes"]) == ckpt["episodes"]
     assert all(int(r["env_steps"]) >= 2 * 10 * int(r["update"]) for r in rows)  # whole episodes, >= batch_size per stream
@@ -113,7 +120,7 @@ def test_run_folder_contents(short_run):
     # what shows a collapsed policy: entropy, the critic's explained variance, the action shares
     assert all(0 < float(r["entropy"]) <= np.log(5) + 1e-6 and float(r["explained_variance"]) <= 1 for r in rows)
     shares = np.array([[float(r[f]) for f in train.ACTION_SHARE_FIELDS] for r in rows])
-    assert np.allclose(shares.sum(1), 1.0) and (shares >= 0).all()
+    assert np.allclose(shares.sum(1), 1.0, atol=1e-3) and (shares >= 0).all()  # (4 significant digits each)
     assert config["args"]["env_version"] == "v2"
     assert not [f for f in os.listdir(short_run) if ".tmp" in f]
 
@@ -149,8 +156,8 @@ def test_compiled_resume_continues_the_same_run_up_to_float_rounding(tmp_path):
     assert len(rows_e) == len(rows_c) > 1
     for a, b in zip(rows_e, rows_c):
         assert (a["update"], a["episodes"], a["env_steps"]) == (b["update"], b["episodes"], b["env_steps"])
-        for key in ("loss", "ac_loss", "entropy", "obs_loss", "team_return"):
-            assert float(a[key]) == pytest.approx(float(b[key]), rel=1e-4, abs=1e-6), key
+        for key in ("loss", "ac_loss", "entropy", "obs_loss", "team_return"):  # (logged at 4 significant digits)
+            assert float(a[key]) == pytest.approx(float(b[key]), rel=2e-3, abs=1e-6), key
     pe, pc = params(eager), params(compiled)
     assert pe.keys() == pc.keys()
     assert all(torch.allclose(pe[k], pc[k], rtol=1e-4, atol=1e-6) for k in pe)
@@ -221,12 +228,12 @@ def logged_updates(csv_path) -> int:
 def test_ctrl_c_saves_a_resumable_checkpoint(tmp_path):
     """SIGINT once two updates are logged: exit code 130, a message naming --resume, and a checkpoint that
     records every logged update. Waits for the progress rows (not a fixed time), and never leaves the run
-    behind."""
+    behind. (A budget of 1,000 episodes logs every update: train.log_interval.)"""
     run_dir = tmp_path / "intersection__nocomm__0"
     csv_path = run_dir / "progress.csv"
     stderr_path = tmp_path / "stderr.txt"
     with open(stderr_path, "w") as stderr_file:  # a file, not a pipe: the progress bar cannot fill it and block
-        proc = subprocess.Popen([sys.executable, "train.py", *TINY, "--method", "nocomm", "--episodes", "100000",
+        proc = subprocess.Popen([sys.executable, "train.py", *TINY, "--method", "nocomm", "--episodes", "1000",
                                  "--checkpoint-every", "100000", "--out", str(tmp_path)],
                                 cwd=ROOT, stdout=subprocess.DEVNULL, stderr=stderr_file, text=True,
                                 start_new_session=True)  # its own process group, so the finally reaches all of it
@@ -244,7 +251,7 @@ def test_ctrl_c_saves_a_resumable_checkpoint(tmp_path):
     assert "interrupted" in stderr and "--resume" in stderr
     ckpt = train.load_checkpoint(str(run_dir))
     rows = read_rows(run_dir)
-    assert ckpt["progress"]["updates"] == len(rows) >= 2 and ckpt["episodes"] == int(rows[-1]["episodes"])
+    assert ckpt["progress"]["updates"] == len(rows) >= 2 and ckpt["episodes"] == int(rows[-1]["episodes"]) < 1000
     assert f"holds {ckpt['episodes']} episodes" in stderr  # the message names the checkpoint's count, not a guess
 
 
@@ -287,6 +294,115 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------------------------------------
+# The run folder's layout: a thinned progress.csv, checkpoint.pt (the policy) beside resume.pt.
+# ---------------------------------------------------------------------------------------------
+def row_ends(episodes: list[int], interval: int) -> list[bool]:
+    """Which of a run's updates (cumulative episodes) end a progress.csv row (train.ends_row)."""
+    ends, before = [], 0
+    for e in episodes:
+        ends.append(train.ends_row(before, e, interval))
+        before = e if ends[-1] else before
+    return ends
+
+
+def test_progress_rows_per_interval_and_a_stopped_run_resumes_to_the_same_rows(tmp_path, monkeypatch):
+    """progress.csv gets a row per ceil(episodes / PROGRESS_ROWS) episodes, each aggregating the updates since the
+    row before (here PROGRESS_ROWS = 4 at 40 episodes: rows of 10), and training is the same run as with a row per
+    update. The updates since the last row travel in resume.pt: a run stopped by a Ctrl-C in the middle of a row
+    writes its partial row, and resumed it writes the uninterrupted run's rows and ends at its weights."""
+    flags = [*TINY, "--method", "nocomm", "--episodes", "40", "--checkpoint-every", "1000"]
+    run = "intersection__nocomm__0"
+    assert train.main([*flags, "--out", str(tmp_path / "every")]) == 0  # 40 episodes: a row per update
+    monkeypatch.setattr(train, "PROGRESS_ROWS", 4)
+    assert train.log_interval(40) == 10 and train.log_interval(500_000) == 125_000
+    assert train.main([*flags, "--out", str(tmp_path / "thin")]) == 0
+    every, thin = read_rows(tmp_path / "every" / run), read_rows(tmp_path / "thin" / run)
+    assert same_params(params(tmp_path / "every" / run), params(tmp_path / "thin" / run))
+    episodes = [int(r["episodes"]) for r in every]
+    ends = row_ends(episodes, 10)
+    assert [r["update"] for r in thin] == [r["update"] for r, end in zip(every, ends[:-1] + [True]) if end]
+    assert len(every) > len(thin) == 4 and thin[-1]["episodes"] == every[-1]["episodes"]
+    first = [r for r in every if int(r["update"]) <= int(thin[0]["update"])]  # the first row's updates
+    weights = np.diff([0] + [int(r["episodes"]) for r in first])
+    for key in ("arrival_rate", "entropy", "loss"):  # episode-weighted means (of values logged at 4 digits)
+        mean = np.average([float(r[key]) for r in first], weights=weights)
+        assert float(thin[0][key]) == pytest.approx(mean, rel=2e-3, abs=1e-6), key
+    assert int(thin[0]["links_outside_range"]) == sum(int(r["links_outside_range"]) for r in first) == 0
+    # Ctrl-C during the first update that does not end a row: the stop writes a partial row, resume.pt keeps it
+    stop_at = next(u for u, end in enumerate(ends, start=1) if not end)
+    real_stats, calls = train.update_stats, {"n": 0}
+
+    def ctrl_c_during(rollout):
+        calls["n"] += 1
+        if calls["n"] == stop_at:
+            os.kill(os.getpid(), signal.SIGINT)  # the first signal: the run stops cleanly after this update
+        return real_stats(rollout)
+
+    monkeypatch.setattr(train, "update_stats", ctrl_c_during)
+    assert train.main([*flags, "--out", str(tmp_path / "stopped")]) == train.EXIT_INTERRUPTED
+    monkeypatch.setattr(train, "update_stats", real_stats)
+    stopped = tmp_path / "stopped" / run
+    state = train.load_checkpoint(str(stopped / "resume.pt"))
+    assert state["progress"]["updates"] == stop_at and len(state["progress_log"]["pending"]) >= 1
+    assert int(read_rows(stopped)[-1]["update"]) == stop_at  # the partial row
+    assert train.main(["--resume", str(stopped)]) == 0
+    assert read_rows(stopped) == thin and same_params(params(stopped), params(tmp_path / "thin" / run))
+
+
+def test_a_run_from_before_resume_pt_resumes_from_its_full_checkpoint(tmp_path):
+    """A run folder of an older train.py holds one full checkpoint.pt and no resume.pt: --resume reads it and
+    continues exactly (the next checkpoint writes both files). A policy-only checkpoint.pt without resume.pt (a
+    committed run) is refused in one line."""
+    old = tmp_path / "old" / "intersection__nocomm__0"
+    assert run_train(*TINY, "--method", "nocomm", "--episodes", "4", "--out", str(old.parent)).returncode == 0
+    state = train.load_checkpoint(str(old / "resume.pt"))
+    state.pop("progress_log")  # what an older train.py wrote as checkpoint.pt
+    train.save_checkpoint(str(old / "checkpoint.pt"), state)
+    os.remove(old / "resume.pt")
+    assert train.resume_file(str(old)) == str(old / "checkpoint.pt")
+    resumed = run_train("--resume", str(old), "--episodes", "8")
+    assert resumed.returncode == 0, resumed.stderr
+    whole = run_train(*TINY, "--method", "nocomm", "--episodes", "8", "--out", str(tmp_path / "whole"))
+    assert whole.returncode == 0, whole.stderr
+    assert read_rows(old) == read_rows(tmp_path / "whole" / old.name)
+    assert same_params(params(old), params(tmp_path / "whole" / old.name))
+    assert (old / "resume.pt").exists() and train.load_checkpoint(str(old))["policy_only"]
+    os.remove(old / "resume.pt")
+    refused = run_train("--resume", str(old), "--episodes", "12")
+    assert refused.returncode == 2 and "holds the policy only" in refused.stderr
+    assert len(refused.stderr.strip().splitlines()) == 1
+
+
+def test_a_500k_episode_run_logs_at_most_1000_rows(tmp_path):
+    """The logger alone, fed 500,000 episodes in updates of 16 to 80 episodes (16 streams): rows of 500 episodes,
+    at most 1,000 of them, every one a multiple of 500 crossed, the last at the run's end; sums and episode-weighted
+    means over the rows are those over the updates (to 4 significant digits)."""
+    args = train.Args(episodes=500_000, tensorboard=False)
+    log = train.ProgressLog(str(tmp_path), args, {}, None, {"updates": 0, "episodes": 0})
+    rng = np.random.default_rng(0)
+    progress, arrived, steps = {"updates": 0, "episodes": 0, "env_steps": 0}, 0.0, 0
+    while progress["episodes"] < args.episodes:
+        n = int(rng.integers(16, 81))
+        progress.update(updates=progress["updates"] + 1, episodes=progress["episodes"] + n,
+                        env_steps=progress["env_steps"] + 10 * n)
+        row = {k: float(rng.random()) for k in train.CSV_FIELDS}
+        row.update(update=progress["updates"], episodes=progress["episodes"], env_steps=progress["env_steps"],
+                   links_outside_range=0, arrival_rate=100.0 * rng.random())
+        arrived += row["arrival_rate"] * n
+        log.add(row, last=progress["episodes"] >= args.episodes)
+    log.close()
+    with open(tmp_path / "progress.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    ends = [int(r["episodes"]) for r in rows]
+    assert len(rows) <= 1000 and ends[-1] == progress["episodes"] and int(rows[-1]["update"]) == progress["updates"]
+    assert all(e // 500 > b // 500 for b, e in zip([0] + ends, ends))
+    per_row = np.diff([0] + ends)
+    assert np.average([float(r["arrival_rate"]) for r in rows], weights=per_row) == pytest.approx(
+        arrived / progress["episodes"], rel=1e-4)
+    assert (tmp_path / "progress.csv").stat().st_size < 300_000
+
+
+# ---------------------------------------------------------------------------------------------
 # In-process properties of the loop (real env, real models).
 # ---------------------------------------------------------------------------------------------
 def test_training_and_evaluation_seeds_are_disjoint():
@@ -321,10 +437,10 @@ def test_lockstep_rollout_gives_a_finite_update(method):
     itself (no second pass), and one update is finite and changes the weights."""
     args, model, envs, rollout = make_rollout(method)
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    losses = train.compute_losses(rollout, model.reward_type, args)
+    losses = learner.compute_losses(rollout, model.reward_type, args)
     assert ("obs_loss" in losses) == (method == "intnet")
     assert torch.isfinite(losses["loss"]) and rollout["log_prob"].requires_grad
-    optimizer = train.make_optimizer(model, args)
+    optimizer = learner.make_optimizer(model, args)
     optimizer.zero_grad()
     losses["loss"].backward()
     optimizer.step()
@@ -343,9 +459,9 @@ def test_streams_play_whole_episodes_until_their_quota():
         assert not active[b, played:].any()
     assert rollout["env_steps"] == int(running.sum())
     assert len(rollout["episodes"]) == int(ends.sum())
-    returns = train.episode_returns(rollout, "team", "v2", args.gamma)
+    returns = learner.episode_returns(rollout, "team", "v2", args.gamma)
     last = torch.from_numpy(ends)
-    tail = args.gamma * train.tail_value(rollout["tail_steps"], rollout["tail_reward"], args.gamma)
+    tail = args.gamma * learner.tail_value(rollout["tail_steps"], rollout["tail_reward"], args.gamma)
     team = rollout["team_reward"] + tail
     assert torch.allclose(returns[last][:, 0], team[last])  # R at an episode's last step: its own reward only
     assert (envs.step_count == 0).all()  # every stream waits at the start of its next episode
@@ -406,13 +522,13 @@ def test_linear_lr_schedule_falls_to_zero_at_the_budget(tmp_path):
     update; the run is named for it and a constant schedule logs --lr throughout."""
     args, _ = train.parse_args(["--lr-schedule", "linear", "--lr", "0.002", "--episodes", "100"])
     assert train.default_run_name(args, 4) == "highway__intnet-lrlinear__0"
-    assert [train.scheduled_lr(args, e) for e in (0, 25, 100, 130)] == [0.002, 0.0015, 0.0, 0.0]
-    assert train.scheduled_lr(train.parse_args(["--lr", "0.002"])[0], 99) == 0.002
+    assert [learner.scheduled_lr(args, e) for e in (0, 25, 100, 130)] == [0.002, 0.0015, 0.0, 0.0]
+    assert learner.scheduled_lr(train.parse_args(["--lr", "0.002"])[0], 99) == 0.002
     result = run_train(*TINY, "--method", "nocomm", "--lr-schedule", "linear", "--episodes", "12", "--out", str(tmp_path))
     assert result.returncode == 0, result.stderr
     rows = read_rows(tmp_path / "intersection__nocomm-lrlinear__0")
     done = [0] + [int(r["episodes"]) for r in rows[:-1]]
-    assert len(rows) > 2 and [float(r["lr"]) for r in rows] == pytest.approx([1e-3 * (1 - d / 12) for d in done])
+    assert len(rows) > 2 and [float(r["lr"]) for r in rows] == pytest.approx([1e-3 * (1 - d / 12) for d in done], rel=1e-3)
     result = run_train(*TINY, "--method", "nocomm", "--episodes", "4", "--out", str(tmp_path))
     assert all(float(r["lr"]) == 1e-3 for r in read_rows(tmp_path / "intersection__nocomm__0"))
 
@@ -423,18 +539,20 @@ def test_linear_entropy_schedule_weighs_each_updates_loss(tmp_path):
     changed on --resume (the schedule would bend mid-run)."""
     args, _ = train.parse_args(["--entropy-schedule", "linear", "--entropy-coeff", "0.04", "--episodes", "100"])
     assert train.default_run_name(args, 4) == "highway__intnet-entlinear__0"
-    assert [train.scheduled_entropy_coeff(args, e) for e in (0, 25, 100, 130)] == pytest.approx([0.04, 0.03, 0.0, 0.0])
-    assert train.scheduled_entropy_coeff(train.parse_args(["--entropy-coeff", "0.04"])[0], 99) == 0.04
+    assert [learner.scheduled_entropy_coeff(args, e) for e in (0, 25, 100, 130)] == pytest.approx([0.04, 0.03, 0.0, 0.0])
+    assert learner.scheduled_entropy_coeff(train.parse_args(["--entropy-coeff", "0.04"])[0], 99) == 0.04
     result = run_train(*TINY, "--method", "nocomm", "--entropy-schedule", "linear", "--episodes", "12", "--out", str(tmp_path))
     assert result.returncode == 0, result.stderr
     run = tmp_path / "intersection__nocomm-entlinear__0"
     rows = read_rows(run)
     done = [0] + [int(r["episodes"]) for r in rows[:-1]]
     coeffs = [float(r["entropy_coeff"]) for r in rows]
-    assert len(rows) > 2 and coeffs == pytest.approx([0.05 * (1 - d / 12) for d in done])
+    assert len(rows) > 2 and coeffs == pytest.approx([0.05 * (1 - d / 12) for d in done], rel=1e-3)
     # No-Comm has no Eq. (6) term and no price: the logged loss is Eq. (7)'s minus this update's entropy bonus
-    assert [float(r["loss"]) for r in rows] == pytest.approx(
-        [float(r["ac_loss"]) - c * float(r["entropy"]) for r, c in zip(rows, coeffs)], rel=1e-4, abs=1e-6)
+    # (each of the three logged at 4 significant digits, so within half a unit of the 4th digit of each)
+    for r, c in zip(rows, coeffs):
+        loss, ac, bonus = float(r["loss"]), float(r["ac_loss"]), c * float(r["entropy"])
+        assert abs(loss - (ac - bonus)) <= 1e-3 * (abs(loss) + abs(ac) + bonus) + 1e-9
     refused = run_train("--resume", str(run), "--episodes", "24")
     assert refused.returncode == 2 and "linear entropy schedule" in refused.stderr
 
@@ -447,16 +565,16 @@ def test_linear_lr_schedule_goes_on_falling_when_a_resume_changes_the_budget(tmp
                      str(tmp_path)).returncode == 0
     refused = run_train("--resume", str(run), "--episodes", "16")
     assert refused.returncode == 2 and "finished its linear lr schedule at 8 episodes" in refused.stderr
-    ckpt = train.load_checkpoint(str(run))   # as if it had been stopped at d episodes of a 24-episode budget
+    ckpt = train.load_checkpoint(str(run / "resume.pt"))   # as if it had been stopped at d of a 24-episode budget
     ckpt["config"]["episodes"] = 24
-    train.save_checkpoint(str(run / "checkpoint.pt"), ckpt)
+    train.save_checkpoint(str(run / "resume.pt"), ckpt)
     d = ckpt["episodes"]
     assert run_train("--resume", str(run), "--episodes", "48").returncode == 0
     rows = read_rows(run)
     resumed = [r for r in rows if int(r["update"]) > ckpt["progress"]["updates"]]
     lr0 = 1e-3 * (1 - d / 24)
     done = [d] + [int(r["episodes"]) for r in resumed[:-1]]
-    assert [float(r["lr"]) for r in resumed] == pytest.approx([lr0 * (1 - (e - d) / (48 - d)) for e in done])
+    assert [float(r["lr"]) for r in resumed] == pytest.approx([lr0 * (1 - (e - d) / (48 - d)) for e in done], rel=1e-3)
     assert train.load_checkpoint(str(run))["progress"]["lr_anchor"] == pytest.approx([d, lr0])
 
 
