@@ -60,6 +60,9 @@ from typing import Optional
 import numpy as np
 import torch
 
+import learner
+import runfolder
+
 import train
 
 EVAL_FORMAT = 4  # cached evaluations of an older format are recomputed (3: v1 individual-reward critics judged on
@@ -511,8 +514,8 @@ def finish_episode(record: dict, obs_list: list, valid_list: list, draws_list: l
     episode = {k: np.stack(v) for k, v in record.items()}
     episode["obs"], episode["obs_valid"] = np.stack(obs_list), np.stack(valid_list)
     episode["draws"] = {k: np.stack([d[k] for d in draws_list]) for k in draws_list[0]}
-    used, possible, outside = train.link_counts(episode["adjacency"], episode["comm_mask"])
-    delivered, _, _ = train.link_counts(episode["delivered"], episode["comm_mask"])
+    used, possible, outside = runfolder.link_counts(episode["adjacency"], episode["comm_mask"])
+    delivered, _, _ = runfolder.link_counts(episode["delivered"], episode["comm_mask"])
     layout = model.payload_layout()  # what one agent sends per step, round by round (channel.py)
     import channel
 
@@ -535,15 +538,13 @@ def run_episodes_batched(batch, model, indices: list, greedy: bool = False) -> l
     the episodes run_episode plays one by one, bit for bit where the arithmetic is.
 
     Episode i starts env b from env seed eval_seeds(i)[0], and every random draw of row b comes from a
-    torch.Generator seeded with eval_seeds(i)[1] (intnet.row_generators), the seed run_episode gives torch's
+    torch.Generator seeded with eval_seeds(i)[1] (learner.row_generators), the seed run_episode gives torch's
     global RNG: row b draws the same numbers in the same order. The forward runs all B rows at once, so a
     matrix product may round differently in the last bit than at B = 1; a sampled action flips only where
     that moves a probability across its uniform draw (tests/test_evaluate.py checks each method's episodes
     equal). Finished envs stop stepping (running mask) until the longest episode ends. Without a V2V
     channel only (the channel draws from one generator per model): evaluate_run plays channels one by one.
     Returns run_episode's dicts, in the order of `indices`."""
-    import intnet
-
     B, agents = len(indices), [f"cav_{k}" for k in range(batch.n_agents)]
     if batch.n_envs != B:
         raise ValueError(f"the batch has {batch.n_envs} envs for {B} episodes")
@@ -557,7 +558,7 @@ def run_episodes_batched(batch, model, indices: list, greedy: bool = False) -> l
     draws_lists, metrics = [[] for _ in range(B)], [None] * B
     running = np.ones(B, dtype=bool)
     state = model.initial_state(B, len(agents))
-    with torch.inference_mode(), intnet.row_generators(generators):
+    with torch.inference_mode(), learner.row_generators(generators):
         while running.any():
             out, state = model(torch.from_numpy(obs), state, torch.from_numpy(comm), torch.from_numpy(active), greedy=greedy)
             action = out.action.numpy().astype(np.int64)
@@ -633,7 +634,7 @@ def eval_episode(task: tuple) -> dict:
 # ----------------------------------------------------------------------------------------------
 def load_run(run: dict):
     """(method, env spec, model config dict, numpy state dict, trained episodes) of a checkpoint."""
-    ckpt = train.load_checkpoint(run["checkpoint"])
+    ckpt = runfolder.load_checkpoint(run["checkpoint"])
     state = {k: v.numpy() for k, v in ckpt["model"].items()}
     spec = train.env_kwargs(train.saved_args(ckpt["config"]))
     return ckpt["method"], spec, ckpt["model_config"], state, ckpt["episodes"]
@@ -724,7 +725,7 @@ def critic_values_of(run: dict, episodes: list[dict]) -> None:
         return
     import learner
 
-    ckpt = train.load_checkpoint(run["checkpoint"])
+    ckpt = runfolder.load_checkpoint(run["checkpoint"])
     critic = learner.CentralCritic(run["config"]["obs_dim"], ckpt["model_config"]["enc_hid_size"])
     critic.load_state_dict(ckpt["critic"])
     import env
@@ -744,9 +745,9 @@ def summarise(episodes: list[dict], args: Args, reward_type: Optional[str] = Non
     """Metrics of a set of test episodes (learned or reference), shared by every row of every table.
 
     Besides the paper's metrics: the discounted team return (what the team-reward learners
-    maximise, train.discounted_team_return), the action shares (a constant policy shows 1.0), and
+    maximise, learner.discounted_team_return), the action shares (a constant policy shows 1.0), and
     for learned policies the mean policy entropy and the critic's explained variance on the test
-    episodes (values against the returns the trainer would credit, train.episode_returns).
+    episodes (values against the returns the trainer would credit, learner.episode_returns).
     """
     mode = "greedy" if args.greedy else "sampled"
     per_episode = []
@@ -754,7 +755,7 @@ def summarise(episodes: list[dict], args: Args, reward_type: Optional[str] = Non
         m = e["metrics"]
         density = m["links_used"] / m["links_possible"] if m["links_possible"] and m["comm_rounds"] else None
         per_episode.append({"arrived_all": m["arrived_all"], "collided": m["collided"], "team_return": m["team_return"],
-                            "discounted_team_return": train.discounted_team_return(e, gamma), "steps": m["steps"],
+                            "discounted_team_return": learner.discounted_team_return(e, gamma), "steps": m["steps"],
                             "graph_density": density, "links_outside_range": m["links_outside_range"],
                             # bytes the fleet sends per step (one packet per link sent) and the share that arrived
                             "fleet_bytes_per_step": m.get("bytes_sent", 0.0) / max(m["steps"], 1),
@@ -774,7 +775,7 @@ def summarise(episodes: list[dict], args: Args, reward_type: Optional[str] = Non
         "fleet_bytes_per_step": float(np.mean([p["fleet_bytes_per_step"] for p in per_episode])),
         "delivered_fraction": float(np.mean(delivered)) if delivered else None,
         "links_outside_range": int(sum(p["links_outside_range"] for p in per_episode)),
-        **train.action_shares(episodes), "entropy": None, "explained_variance": None,
+        **runfolder.action_shares(episodes), "entropy": None, "explained_variance": None,
     }
     if reward_type is not None:  # a learned policy: its entropy and its critic on the test episodes
         entropy = np.concatenate([e["entropy"][e["active"]] for e in episodes])
@@ -784,10 +785,10 @@ def summarise(episodes: list[dict], args: Args, reward_type: Optional[str] = Non
                                                             "tail_steps", "tail_reward")}
             one["running"] = torch.ones(one["active"].shape[:2], dtype=torch.bool)
             active = one["active"][0]
-            returns.append(train.episode_returns(one, reward_type, env_version, gamma)[0][active])
+            returns.append(learner.episode_returns(one, reward_type, env_version, gamma)[0][active])
             values.append(torch.as_tensor(e["value"])[active])
         values, returns = torch.cat(values), torch.cat(returns)
-        explained = train.explained_variance(values, returns, torch.ones_like(values, dtype=torch.bool))
+        explained = learner.explained_variance(values, returns, torch.ones_like(values, dtype=torch.bool))
         result["entropy"] = float(entropy.mean())
         result["explained_variance"] = None if math.isnan(explained) else explained
     result["per_episode"] = per_episode
@@ -1239,7 +1240,7 @@ def evaluate_main(args: Args) -> int:
                 continue
             try:
                 result = evaluate_run(run, args)
-            except train.DamagedRun as err:
+            except runfolder.DamagedRun as err:
                 print(f"evaluate.py: skipping {run['name']}: {err}", file=sys.stderr)
                 continue
             result = {**result, **training_settings(run, result["trained_episodes"])}

@@ -38,9 +38,6 @@ from torch import Tensor, nn
 
 import channel
 import learner
-# moved out of this file, re-exported until their callers import them from there (train.py, learner.py, evaluate.py)
-from channel import communication_price  # noqa: F401
-from learner import row_generators  # noqa: F401
 
 __all__ = [
     "IntNetConfig", "StepOutput", "ObservationEncoder", "gat_attention", "neighbourhood_softmax", "GATLayer",

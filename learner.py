@@ -41,8 +41,8 @@ def gae_advantages(rewards: Tensor, values: Tensor, mc_returns: Tensor, active: 
     """GAE(lambda) advantages and value targets over streams of episodes played back to back.
 
     rewards (B, T, N): what each agent is credited at each step, the tail of an all-arrived episode
-    already folded into its last step (train.credited_returns' rewards); values (B, T, N): V(o_i^t);
-    mc_returns (B, T, N): the Monte-Carlo returns of the same rewards (train.credited_returns);
+    already folded into its last step (learner.credited_returns' rewards); values (B, T, N): V(o_i^t);
+    mc_returns (B, T, N): the Monte-Carlo returns of the same rewards (learner.credited_returns);
     active (B, T, N): agent acted at t; ends (B, T): step t is the last of an episode.
 
     An agent that has arrived no longer acts, but the return credited to its earlier actions runs on to
@@ -298,7 +298,7 @@ def critic_values(critic: Optional[CentralCritic], rollout: dict, max_steps: int
 # train.py collects a rollout (collect_rollout: B streams in lockstep, whole episodes) and hands it
 # here; this section turns it into returns, losses and one optimiser step (or PPO's several), and
 # says which learning rate and entropy weight each update uses. train.py re-exports these names
-# (train.compute_losses, train.credited_returns, ...), which evaluate.py, tools/ and exercises/ call.
+# (learner.compute_losses, learner.credited_returns, ...), which evaluate.py, tools/ and exercises/ call.
 # `args` is train.Args, read by field name: learner.py never imports train.py (no arrow runs back up).
 class NonFiniteLoss(RuntimeError):
     """A loss or a gradient norm that is NaN or infinite: the update stops before the weights change."""
@@ -430,14 +430,14 @@ def compute_losses(rollout: dict, reward_type: str, args, critic=None, max_steps
 
 
 def price_links(losses: dict, link_usage, args):
-    """--comm-cost: LAMBDA x intnet.communication_price (the rollout's graph density, straight-through), logged
+    """--comm-cost: LAMBDA x channel.communication_price (the rollout's graph density, straight-through), logged
     as losses["comm_price"]; 0 without a price or a learned scheduler. With --comm-target the density is
     measured even while the price is 0 (adapt_price needs it)."""
-    import intnet
+    import channel
 
     if not (args.comm_cost or args.comm_target is not None) or link_usage is None:
         return 0.0
-    losses["comm_price"] = intnet.communication_price(link_usage)
+    losses["comm_price"] = channel.communication_price(link_usage)
     return args.comm_cost * losses["comm_price"]
 
 

@@ -25,6 +25,8 @@ from typing import Optional
 
 import numpy as np
 
+import runfolder
+
 import train
 from evaluate import (LATE_WINDOW, ONSET_ARRIVAL, TRAINING_FIELDS, Args, aggregate, beats_floor, best_constant,
                       build_env_and_model, constant_twin, default_n, episodes_per_update, evaluate_references,
@@ -141,7 +143,7 @@ def budget_note(runs: list[dict]) -> str:
 
 
 REFERENCE_LABEL = {"rule": "*rule (privileged)*", "random": "*random*", **{
-    f"constant:{a}": f"*always {a}*" for a in train.ACTION_NAMES}}
+    f"constant:{a}": f"*always {a}*" for a in runfolder.ACTION_NAMES}}
 REFERENCE_NOTE = ("rows/columns in italics are reference policies of rules.py on the same test seeds (no "
                   "training): the privileged rule policy reads the simulator's state (a ceiling), random and the "
                   "constant actions read nothing (floors)")
@@ -171,14 +173,14 @@ def reference_table(references: dict, args: Args) -> str:
             rows.append([scenario_title(sc), str(n), REFERENCE_LABEL[name], f"{r['arrival_rate']:.0f}",
                          f"{r['collision_rate']:.0f}", f"{r['team_return']:.2f}", f"{r['discounted_team_return']:.2f}"])
             csv_rows.append({"scenario": sc, "n_cavs": n, "policy": name, **{k: r[k] for k in (
-                "arrival_rate", "collision_rate", "team_return", "discounted_team_return", *train.ACTION_SHARE_FIELDS)}})
+                "arrival_rate", "collision_rate", "team_return", "discounted_team_return", *runfolder.ACTION_SHARE_FIELDS)}})
     return write_table(os.path.join(args.results, "reference_policies"),
                        f"Reference policies (floors and ceilings), scenarios {args.env_version}",
                        ["Scenario", "CAVs", "Policy", "Arrival %", "Collision %", "Team return",
                         f"Discounted team return (gamma {args.gamma})"], rows, csv_rows,
                        [f"{args.episodes} test episodes, {seeds_label(args)}, policy seed i",
                         "team return: sum of the team reward over the episode, skipped all-arrived steps included; "
-                        "discounted: R^0 as train.credited_returns computes it"])
+                        "discounted: R^0 as learner.credited_returns computes it"])
 
 
 def table1_runs(runs: list[dict], references: dict, args: Args, common: str) -> str:
@@ -187,14 +189,14 @@ def table1_runs(runs: list[dict], references: dict, args: Args, common: str) -> 
     per scenario the best constant action and the rule on the same test seeds. A learned policy whose
     action shares sit on one action and whose arrival a constant matches has learned nothing."""
     def shares(r):
-        return " / ".join("-" if r.get(f) is None else f"{r[f]:.2f}" for f in train.ACTION_SHARE_FIELDS)
+        return " / ".join("-" if r.get(f) is None else f"{r[f]:.2f}" for f in runfolder.ACTION_SHARE_FIELDS)
 
     def number(value, digits):
         return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
 
     rows, csv_rows = [], []
     fields = ("arrival_rate", "late_train_arrival", "collision_rate", "discounted_team_return", "entropy",
-              "explained_variance", *train.ACTION_SHARE_FIELDS)
+              "explained_variance", *runfolder.ACTION_SHARE_FIELDS)
     for sc in SCENARIO_LABEL:
         refs = references.get((sc, default_n(sc)), {})
         floor = best_constant(refs)
@@ -391,8 +393,8 @@ def table3_scheduler(results: list[dict], references: dict, args: Args, common: 
                         budget_note(used), "missing runs: " + (", ".join(missing) or "none"),
                         REFERENCE_NOTE + "; here the intersection's best constant action (by arrival) and the rule"]
                        + (["price: train.py --comm-cost LAMBDA (not in the paper), LAMBDA x graph density of the "
-                           "learned graphs added to the loss (intnet.communication_price); density target: "
-                           "--comm-target RHO, the price adapted by dual ascent (train.adapt_price); the paper's "
+                           "learned graphs added to the loss (channel.communication_price); density target: "
+                           "--comm-target RHO, the price adapted by dual ascent (learner.adapt_price); the paper's "
                            "rows are unpriced; success against density: fig_bandwidth.png"] if len(settings) > 2 else []))
 
 
@@ -429,7 +431,7 @@ def runs_csv(results: list[dict], references: dict, args: Args) -> None:
         fields = ["run", "env_version", "scenario", "method", "seed", "n_agents", "horizon", "scheduler", "comm_cost",
                   "comm_target", "train_channel", "eval_channel", "trained_episodes", "mode", "episodes", "eval_seeds", "arrival_rate", "collision_rate",
                   "team_return", "discounted_team_return", "graph_density", "payload_bytes", "fleet_bytes_per_step",
-                  "delivered_fraction", "links_outside_range", "entropy", "explained_variance", *train.ACTION_SHARE_FIELDS,
+                  "delivered_fraction", "links_outside_range", "entropy", "explained_variance", *runfolder.ACTION_SHARE_FIELDS,
                   *TRAINING_FIELDS, "updates", "late_train_arrival", "arrival_onset", "constant_twin", "constant_twin_episodes"]
         writer = csv.DictWriter(fh, fields)
         writer.writeheader()
@@ -450,7 +452,7 @@ def runs_table(results: list[dict], args: Args) -> str:
              value(r, "value_coeff", "g"), value(r, "gamma", "g"), r.get("reward") or "-",
              value(r, "trained_episodes", ","), value(r, "updates", ","), value(r, "arrival_rate", ".0f"),
              value(r, "collision_rate", ".0f"), value(r, "entropy", ".2f"), value(r, "explained_variance", ".2f"),
-             " / ".join(value(r, f, ".2f") for f in train.ACTION_SHARE_FIELDS), value(r, "arrival_onset", ","),
+             " / ".join(value(r, f, ".2f") for f in runfolder.ACTION_SHARE_FIELDS), value(r, "arrival_onset", ","),
              "-" if r.get("constant_twin") is None else f"{r['constant_twin']} {r['constant_twin_episodes']}/{r['episodes']}"]
             for r in results]
     md = ["## Every evaluated run", "", "| run | lr (schedule) | batch / stream | streams | adv. norm | entropy coeff | value coeff | "
@@ -997,7 +999,7 @@ def communication_moments(episode: dict) -> tuple[int, int]:
     """Fig. 7's two moments: entering = earliest step with the most possible links (all CAVs
     close, approaching the intersection); leaving = last step with any possible link (most CAVs
     have exited; the links left are between CAVs still inside)."""
-    _, possible, _ = train.link_counts(episode["adjacency"], episode["comm_mask"])
+    _, possible, _ = runfolder.link_counts(episode["adjacency"], episode["comm_mask"])
     entering = int(np.argmax(possible))
     leaving = int(np.nonzero(possible)[0][-1]) if possible.any() else len(possible) - 1
     return entering, leaving

@@ -1,13 +1,13 @@
 """Exercise 3 (**): Eq. (7), discounted returns and the masked actor-critic loss.
 
-Mirrors: intnet.py, `discounted_returns` and `actor_critic_loss` (called by train.compute_losses).
+Mirrors: intnet.py, `discounted_returns` and `actor_critic_loss` (called by learner.compute_losses).
 Paper: §III-C, Eq. (7); gamma = 0.9 and lambda = 0.01 in Table V.
 
 Part A, the Monte-Carlo return, computed backwards in time:
     R_t = mask_t * (r_t + gamma * R_{t+1}),   R_T = 0
 The mask is 1 while the episode runs and 0 after it, so a return never reaches past an episode's
 end (a row may hold two episodes separated by a masked step). Which mask the trainer passes is its
-choice: since env v2, train.credited_returns passes the *episode's* running mask, so an agent's
+choice: since env v2, learner.credited_returns passes the *episode's* running mask, so an agent's
 return runs to the end of the episode, past its own arrival (the team keeps earning); v1 passed
 the agent's own active mask and stopped the return at its arrival.
 

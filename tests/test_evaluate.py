@@ -17,6 +17,7 @@ sys.path.insert(0, str(ROOT))
 
 import evaluate  # noqa: E402
 import report  # noqa: E402
+import runfolder  # noqa: E402
 import train  # noqa: E402
 
 TINY = ["--scenario", "intersection", "--batch-size", "10", "--episodes", "3", "--no-tensorboard"]
@@ -122,7 +123,7 @@ def test_cache_follows_the_checkpoints_content_not_its_mtime(runs_dir, evaluated
     monkeypatch.setattr(evaluate, "run_episode", no_play)
     cached = json.loads((copy / "eval_sampled_2.json").read_text())
     assert evaluate.evaluate_run(run, args) == cached
-    ckpt = train.load_checkpoint(str(copy / "checkpoint.pt"))
+    ckpt = runfolder.load_checkpoint(str(copy / "checkpoint.pt"))
     ckpt["episodes"] += 1  # as if training had gone on
     import torch
 
@@ -169,10 +170,10 @@ def test_graph_density_counts_possible_directed_links():
     agent 0 hears nobody, agent 2 hears 1: 3 of 4 used; the diagonal never counts."""
     comm = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], dtype=bool)[None]
     adjacency = np.array([[0, 0, 0], [1, 1, 1], [0, 1, 0]], dtype=bool)[None, None]
-    used, possible, outside = train.link_counts(adjacency, comm)
+    used, possible, outside = runfolder.link_counts(adjacency, comm)
     assert used.tolist() == [[3]] and possible.tolist() == [4] and outside.tolist() == [[0]]
     adjacency[0, 0, 0, 2] = True  # 0 hears 2, out of range: reported as a violation
-    assert train.link_counts(adjacency, comm)[2].tolist() == [[1]]
+    assert runfolder.link_counts(adjacency, comm)[2].tolist() == [[1]]
 
 
 def test_cells_are_mean_and_sample_std_over_seeds():
@@ -266,7 +267,7 @@ def test_learned_cell_that_does_not_beat_the_best_constant_is_flagged(tmp_path):
 def test_table1_runs_lists_each_learned_run_beside_the_best_constant_and_the_rule(tmp_path):
     """table1_runs.md: one row per learned main-setting run with its entropy, critic and action shares,
     then the scenario's best constant action and the rule; the † follows the run's own arrival."""
-    shares = {f: 0.0 for f in evaluate.train.ACTION_SHARE_FIELDS}
+    shares = {f: 0.0 for f in evaluate.runfolder.ACTION_SHARE_FIELDS}
     refs = {("merge", 3): {"constant:LANE_LEFT": {**fake_reference("constant:LANE_LEFT", 12.0, "merge"), **shares,
                                                   "share_LANE_LEFT": 1.0},
                            "constant:IDLE": {**fake_reference("constant:IDLE", 0.0, "merge"), **shares, "share_IDLE": 1.0},
@@ -645,12 +646,17 @@ def test_a_slimmed_run_evaluates_as_before_from_its_re_keyed_cache_and_refuses_t
 
     run_dir = tmp_path / "intersection__intnet__0"
     shutil.copytree(runs_dir / "intersection__intnet__0", run_dir)
-    full = train.load_checkpoint(str(run_dir))
     cache_name = next(n for n in os.listdir(run_dir) if n.startswith("eval_"))
+    # a run trained before resume.pt existed: one full checkpoint.pt, its evaluation keyed by that file
+    os.replace(run_dir / "resume.pt", run_dir / "checkpoint.pt")
+    cached = json.loads((run_dir / cache_name).read_text())
+    cached["checkpoint_sha256"] = evaluate.checkpoint_digest(str(run_dir / "checkpoint.pt"))
+    (run_dir / cache_name).write_text(json.dumps(cached))
+    full = runfolder.load_checkpoint(str(run_dir))
     before = json.loads((run_dir / cache_name).read_text())
     assert "re-keyed" in sweep.slim_run(str(run_dir)) and sweep.slim_run(str(run_dir)) == "already policy-only"
-    slim = train.load_checkpoint(str(run_dir))
-    assert set(full) - set(slim) == {"optimizer", "rng"} and slim["policy_only"]
+    slim = runfolder.load_checkpoint(str(run_dir))
+    assert set(full) - set(slim) == set(runfolder.RESUME_ONLY) and slim["policy_only"]
     assert all(torch.equal(full["model"][k], slim["model"][k]) for k in full["model"])
     after = json.loads((run_dir / cache_name).read_text())
     assert after["checkpoint_sha256"] == evaluate.checkpoint_digest(str(run_dir / "checkpoint.pt")) != before["checkpoint_sha256"]

@@ -14,12 +14,13 @@ import pytest
 import torch
 
 import learner
+import runfolder
 import train
 from test_train import TINY, make_rollout, params, read_rows, run_train, same_params
 
 
 def rollout_returns(rollout, gamma):
-    returns, rewards = train.episode_returns(rollout, "team", "v2", gamma, with_rewards=True)
+    returns, rewards = learner.episode_returns(rollout, "team", "v2", gamma, with_rewards=True)
     return returns, rewards
 
 
@@ -122,7 +123,7 @@ def test_ppo_and_central_critic_runs_resume_exactly(tmp_path, flags):
     a, b = tmp_path / "part" / name, tmp_path / "whole" / name
     assert read_rows(a) == read_rows(b) and len(read_rows(a)) >= 2
     assert same_params(params(a), params(b))
-    critic_a, critic_b = (train.load_checkpoint(str(run))["critic"] for run in (a, b))
+    critic_a, critic_b = (runfolder.load_checkpoint(str(run))["critic"] for run in (a, b))
     assert same_params(critic_a, critic_b) and not same_params(critic_a, learner.CentralCritic(
         json.loads((a / "config.json").read_text())["obs_dim"]).state_dict())
     config = json.loads((a / "config.json").read_text())["args"]
@@ -152,10 +153,11 @@ def test_a_density_target_adapts_the_price_by_dual_ascent_and_resumes_with_it(tm
     rows = read_rows(run)
     prices, densities = [float(r["comm_lambda"]) for r in rows], [float(r["comm_price"]) for r in rows]
     assert len(rows) >= 3 and prices[0] == 0.01
-    assert prices[1:] == pytest.approx([max(0.0, p + 0.05 * (d - 0.2)) for p, d in zip(prices, densities)][:-1])
+    # progress.csv keeps 4 significant digits
+    assert prices[1:] == pytest.approx([max(0.0, p + 0.05 * (d - 0.2)) for p, d in zip(prices, densities)][:-1], rel=1e-3)
     assert prices[-1] != prices[0]  # the densities are not all at the target: the price moved
-    assert train.load_checkpoint(str(run))["progress"]["comm_lambda"] == pytest.approx(
-        max(0.0, prices[-1] + 0.05 * (densities[-1] - 0.2)))
+    assert runfolder.load_checkpoint(str(run))["progress"]["comm_lambda"] == pytest.approx(
+        max(0.0, prices[-1] + 0.05 * (densities[-1] - 0.2)), rel=1e-3)
     # resumed in two halves: the same rows as the uninterrupted run
     half = run_train(*flags, "--episodes", "6", "--out", str(tmp_path / "b"))
     assert half.returncode == 0, half.stderr
@@ -181,7 +183,7 @@ def test_evaluation_reads_a_central_runs_values_from_its_critic(tmp_path):
     episode = evaluate.run_episode(env, model, *train.eval_seeds(0))
     head = episode["value"].copy()
     evaluate.critic_values_of(run, [episode])
-    ckpt = train.load_checkpoint(run["checkpoint"])
+    ckpt = runfolder.load_checkpoint(run["checkpoint"])
     critic = learner.CentralCritic(run["config"]["obs_dim"])
     critic.load_state_dict(ckpt["critic"])
     T = episode["active"].shape[0]

@@ -1,4 +1,4 @@
-"""train.compute_losses on a hand-built two-episode rollout, against a hand calculation (§III-C).
+"""learner.compute_losses on a hand-built two-episode rollout, against a hand calculation (§III-C).
 
 Two episodes of N = 2 CAVs, gamma = 0.5, v2 rules (env.py): the return R_i^t runs to the end of
 the episode (an arrived CAV keeps earning 1 per step), and an all-arrived end adds the discounted
@@ -16,6 +16,7 @@ written out here by hand.
 import pytest
 import torch
 
+import learner
 import train
 from conftest import run_steps
 
@@ -97,7 +98,7 @@ def test_compute_losses_equals_the_hand_calculation(method, reward_type):
         with torch.no_grad():
             model.obs_predictor.net[-1].weight.normal_(0.0, 0.3)
     rollout, pieces = hand_built_rollout(model)
-    losses = train.compute_losses(rollout, model.reward_type, args)
+    losses = learner.compute_losses(rollout, model.reward_type, args)
 
     # The hand calculation, episode by episode, on the model's outputs of each episode.
     policy, value_sq, obs_sq, obs_count = 0.0, 0.0, 0.0, 0

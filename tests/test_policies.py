@@ -1,6 +1,5 @@
 """rules.py: the reference rows of the tables (floors and ceilings)."""
 
-import numpy as np
 import pytest
 
 import rules

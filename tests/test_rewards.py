@@ -1,11 +1,11 @@
 """The v2 scenario rules (env.py): highway-env's reward on hand-made states, arrival that pays in the
-env and in the trainer's returns (train.credited_returns), and v1 kept one flag away."""
+env and in the trainer's returns (learner.credited_returns), and v1 kept one flag away."""
 
 import numpy as np
 import pytest
 import torch
 
-import train
+import learner
 from env import SCENARIOS, make_env
 
 
@@ -142,7 +142,7 @@ def return_at_start(rewards, active, tail_steps, tail_reward, credit, team):
     if team:
         r = r.mean(-1, keepdim=True).expand_as(r)
     running = torch.ones(r.shape[0], dtype=torch.bool)
-    R = train.credited_returns(r[None], torch.as_tensor(active)[None], running[None],
+    R = learner.credited_returns(r[None], torch.as_tensor(active)[None], running[None],
                                torch.as_tensor(tail_steps)[None], torch.as_tensor(tail_reward)[None], GAMMA, credit)
     return float(R[0, 0, 0])
 

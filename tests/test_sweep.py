@@ -18,6 +18,7 @@ sys.path.insert(0, str(ROOT))
 
 import evaluate  # noqa: E402
 from tools import sweep  # noqa: E402
+import runfolder  # noqa: E402
 import train  # noqa: E402
 
 TINY = "--batch-size 10 --streams 2 --no-tensorboard"
@@ -97,7 +98,7 @@ def test_sweep_starts_skips_and_resumes_runs(tmp_path, sweep_main):
     for name in ("intersection__intnet__0", "intersection__intnet-nosched__0"):
         assert sweep.episodes_done(str(out / name)) >= 4
         assert (out / f"{name}.log").exists()
-    config = train.load_checkpoint(str(out / "intersection__intnet-nosched__0"))["config"]
+    config = runfolder.load_checkpoint(str(out / "intersection__intnet-nosched__0"))["config"]
     assert config["no_scheduler"] and config["batch_size"] == 10 and config["learner_threads"] == 1
     again = sweep_main("table3", "--seeds", "0", "--episodes", "4", "--out", str(out), "--no-ray")
     assert again.returncode == 0 and "nothing to run" in again.stdout and again.stdout.count("done (") == 2

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import evaluate
+import runfolder
 import train
 from test_train import TIMING_COLUMNS, TINY, same_params
 from tools import thin_progress
@@ -35,16 +36,16 @@ def runs(tmp_path_factory):
     out = tmp_path_factory.mktemp("thin")
     assert train.main([*FLAGS, "--out", str(out / "old")]) == 0  # 40 episodes: a row per update
     old = out / "old" / RUN
-    state = train.load_checkpoint(str(old / "resume.pt"))
+    state = runfolder.load_checkpoint(str(old / "resume.pt"))
     state.pop("progress_log")
-    train.save_checkpoint(str(old / "checkpoint.pt"), state)  # a full checkpoint.pt, as older runs have
+    runfolder.save_checkpoint(str(old / "checkpoint.pt"), state)  # a full checkpoint.pt, as older runs have
     os.remove(old / "resume.pt")
-    rows_before = train.PROGRESS_ROWS
-    train.PROGRESS_ROWS = 4
+    rows_before = runfolder.PROGRESS_ROWS
+    runfolder.PROGRESS_ROWS = 4
     try:
         assert train.main([*FLAGS, "--out", str(out / "new")]) == 0
     finally:
-        train.PROGRESS_ROWS = rows_before
+        runfolder.PROGRESS_ROWS = rows_before
     return old, out / "new" / RUN
 
 
@@ -52,29 +53,29 @@ def test_an_old_run_gets_the_rows_and_the_checkpoint_train_py_writes_today(runs,
     old, new = runs
     src = tmp_path / "src" / RUN
     shutil.copytree(old, src)
-    full = train.load_checkpoint(str(src))
+    full = runfolder.load_checkpoint(str(src))
     digest = evaluate.checkpoint_digest(str(src / "checkpoint.pt"))
     (src / "eval_sampled_3.json").write_text(json.dumps({"checkpoint_sha256": digest, "format": evaluate.EVAL_FORMAT,
                                                          "arrival_rate": 50.0}))
     (src / "eval_sampled_100.json").write_text(json.dumps({"checkpoint_sha256": "0" * 64, "format": evaluate.EVAL_FORMAT}))
     before = {p.name: p.read_bytes() for p in src.iterdir()}
-    monkeypatch.setattr(train, "PROGRESS_ROWS", 4)  # as the `new` run was trained: rows of 10 episodes
+    monkeypatch.setattr(runfolder, "PROGRESS_ROWS", 4)  # as the `new` run was trained: rows of 10 episodes
     assert thin_progress.main([str(tmp_path / "src"), "--out", str(tmp_path / "dst")]) == 0
     assert "4 rows of 10 episodes" in capsys.readouterr().out
     assert {p.name: p.read_bytes() for p in src.iterdir()} == before  # --out leaves the source as it was
     dst = tmp_path / "dst" / RUN
     # progress.csv: train.py's rows, each number within the 4th significant digit (the tool sums 4-digit values)
     got, want = raw_rows(dst), raw_rows(new)
-    assert len(got) == len(want) == 4 and list(got[0]) == train.CSV_FIELDS
+    assert len(got) == len(want) == 4 and list(got[0]) == runfolder.CSV_FIELDS
     for g, w in zip(got, want):
         assert [g[k] for k in ("update", "episodes", "env_steps", "links_outside_range")] == [
             w[k] for k in ("update", "episodes", "env_steps", "links_outside_range")]
-        for k in set(train.CSV_FIELDS) - TIMING_COLUMNS:  # (the two runs took their own time)
+        for k in set(runfolder.CSV_FIELDS) - TIMING_COLUMNS:  # (the two runs took their own time)
             assert float(g[k]) == pytest.approx(float(w[k]), rel=2e-3, abs=1e-6, nan_ok=True), k
     assert all(len(v.lstrip("-0.").replace(".", "")) <= 4 for r in got for v in r.values() if v != "nan")
     # checkpoint.pt: policy-only, the weights bit for bit, the entries evaluate.py reads unchanged
-    slim = train.load_checkpoint(str(dst))
-    assert slim["policy_only"] and not set(train.RESUME_ONLY) & set(slim)
+    slim = runfolder.load_checkpoint(str(dst))
+    assert slim["policy_only"] and not set(runfolder.RESUME_ONLY) & set(slim)
     assert thin_progress.same_bits(slim["model"], full["model"]) and same_params(slim["model"], full["model"])
     assert all(slim[k] == full[k] for k in ("config", "model_config", "method", "episodes", "progress", "obs_dim"))
     assert (dst / "checkpoint.pt").stat().st_size < (src / "checkpoint.pt").stat().st_size
@@ -112,12 +113,12 @@ def test_a_500k_episode_log_thins_to_1000_rows_that_evaluate_reads_alike(tmp_pat
     while episodes < 500_000:
         n = int(rng.integers(16, 81))
         u, episodes, steps = u + 1, episodes + n, steps + 12 * n
-        row = {k: f"{rng.random():.6f}" for k in train.CSV_FIELDS}
+        row = {k: f"{rng.random():.6f}" for k in runfolder.CSV_FIELDS}
         row.update(update=u, episodes=episodes, env_steps=steps, links_outside_range=0,
                    arrival_rate=f"{min(100.0, episodes / 4000 + 10 * rng.random()):.6f}", lr="")  # lr: an older column
         rows.append(row)
     with open(run / "progress.csv", "w", newline="") as fh:
-        writer = csv.DictWriter(fh, train.CSV_FIELDS)
+        writer = csv.DictWriter(fh, runfolder.CSV_FIELDS)
         writer.writeheader()
         writer.writerows(rows)
     before = evaluate.read_progress({"dir": str(run)})

@@ -23,6 +23,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import learner  # noqa: E402
+import runfolder  # noqa: E402
 import train  # noqa: E402
 
 TINY = ["--scenario", "intersection", "--batch-size", "10", "--streams", "2", "--no-tensorboard"]
@@ -43,7 +44,7 @@ def read_rows(run_dir):
 
 
 def params(run_dir):
-    return train.load_checkpoint(str(run_dir))["model"]
+    return runfolder.load_checkpoint(str(run_dir))["model"]
 
 
 def same_params(a, b):
@@ -104,14 +105,14 @@ def test_run_folder_contents(short_run):
     assert config["args"]["batch_size"] == 10 and config["model_config"]["horizon"] == 2 and config["args"]["streams"] == 2
     assert config["args"]["backend"] == "engine"
     # checkpoint.pt: the policy (weights, config, counters), what evaluate.py reads; resume.pt: the whole run state
-    ckpt, state = train.load_checkpoint(str(short_run)), train.load_checkpoint(str(short_run / "resume.pt"))
-    assert ckpt["policy_only"] and not set(train.RESUME_ONLY) & set(ckpt)
+    ckpt, state = runfolder.load_checkpoint(str(short_run)), runfolder.load_checkpoint(str(short_run / "resume.pt"))
+    assert ckpt["policy_only"] and not set(runfolder.RESUME_ONLY) & set(ckpt)
     assert {"model", "config", "episodes", "progress", "model_config", "method"} <= set(ckpt)
     assert {"model", "optimizer", "config", "episodes", "rng", "progress", "progress_log"} <= set(state)
     assert same_params(ckpt["model"], state["model"]) and ckpt["progress"] == state["progress"]
     assert ckpt["episodes"] >= 4 and ckpt["config"]["method"] == "intnet"
-    assert train.resume_file(str(short_run)) == str(short_run / "resume.pt")
-    assert train.resume_file(str(short_run / "checkpoint.pt")) == str(short_run / "resume.pt")
+    assert runfolder.resume_file(str(short_run)) == str(short_run / "resume.pt")
+    assert runfolder.resume_file(str(short_run / "checkpoint.pt")) == str(short_run / "resume.pt")
     rows = read_rows(short_run)
     assert int(rows[-1]["episodes"]) == ckpt["episodes"]
     assert all(int(r["env_steps"]) >= 2 * 10 * int(r["update"]) for r in rows)  # whole episodes, >= batch_size per stream
@@ -119,7 +120,7 @@ def test_run_folder_contents(short_run):
     assert all(np.isfinite(float(r["obs_loss"])) for r in rows)  # IntNet's predictor is trained (Eq. 6)
     # what shows a collapsed policy: entropy, the critic's explained variance, the action shares
     assert all(0 < float(r["entropy"]) <= np.log(5) + 1e-6 and float(r["explained_variance"]) <= 1 for r in rows)
-    shares = np.array([[float(r[f]) for f in train.ACTION_SHARE_FIELDS] for r in rows])
+    shares = np.array([[float(r[f]) for f in runfolder.ACTION_SHARE_FIELDS] for r in rows])
     assert np.allclose(shares.sum(1), 1.0, atol=1e-3) and (shares >= 0).all()  # (4 significant digits each)
     assert config["args"]["env_version"] == "v2"
     assert not [f for f in os.listdir(short_run) if ".tmp" in f]
@@ -135,7 +136,7 @@ def test_resume_continues_exactly_and_same_seed_same_run(short_run, tmp_path):
     fresh_dir = tmp_path / "intersection__intnet__0"
     assert read_rows(short_run) == read_rows(fresh_dir)  # same updates, same losses, same metrics
     assert same_params(params(short_run), params(fresh_dir))
-    assert train.load_checkpoint(str(short_run))["episodes"] == train.load_checkpoint(str(fresh_dir))["episodes"] >= 8
+    assert runfolder.load_checkpoint(str(short_run))["episodes"] == runfolder.load_checkpoint(str(fresh_dir))["episodes"] >= 8
 
 
 def test_compiled_resume_continues_the_same_run_up_to_float_rounding(tmp_path):
@@ -204,7 +205,7 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path):
     assert result.returncode == train.EXIT_NONFINITE
     assert "loss is nan at update 3" in result.stderr and "last good checkpoint" in result.stderr
     run_dir = tmp_path / "intersection__commnet__0"
-    ckpt = train.load_checkpoint(str(run_dir))
+    ckpt = runfolder.load_checkpoint(str(run_dir))
     rows = read_rows(run_dir)
     assert len(rows) == 2 and ckpt["progress"]["updates"] == 2 and ckpt["episodes"] == int(rows[-1]["episodes"])
     assert all(torch.isfinite(v).all() for v in ckpt["model"].values() if v.is_floating_point())
@@ -228,7 +229,7 @@ def logged_updates(csv_path) -> int:
 def test_ctrl_c_saves_a_resumable_checkpoint(tmp_path):
     """SIGINT once two updates are logged: exit code 130, a message naming --resume, and a checkpoint that
     records every logged update. Waits for the progress rows (not a fixed time), and never leaves the run
-    behind. (A budget of 1,000 episodes logs every update: train.log_interval.)"""
+    behind. (A budget of 1,000 episodes logs every update: runfolder.log_interval.)"""
     run_dir = tmp_path / "intersection__nocomm__0"
     csv_path = run_dir / "progress.csv"
     stderr_path = tmp_path / "stderr.txt"
@@ -249,7 +250,7 @@ def test_ctrl_c_saves_a_resumable_checkpoint(tmp_path):
     stderr = stderr_path.read_text()
     assert proc.returncode == train.EXIT_INTERRUPTED, stderr
     assert "interrupted" in stderr and "--resume" in stderr
-    ckpt = train.load_checkpoint(str(run_dir))
+    ckpt = runfolder.load_checkpoint(str(run_dir))
     rows = read_rows(run_dir)
     assert ckpt["progress"]["updates"] == len(rows) >= 2 and ckpt["episodes"] == int(rows[-1]["episodes"]) < 1000
     assert f"holds {ckpt['episodes']} episodes" in stderr  # the message names the checkpoint's count, not a guess
@@ -259,7 +260,7 @@ def test_a_stop_mid_update_names_the_checkpoint_it_leaves(tmp_path, monkeypatch,
     """A second Ctrl-C can land after an update has counted its episodes but before it is logged and saved:
     the message must give the checkpoint's episode count (where --resume starts), not the unsaved one."""
     calls = {"n": 0}
-    real_stats = train.update_stats
+    real_stats = runfolder.update_stats
 
     def stopped_in_third_update(rollout):
         calls["n"] += 1
@@ -267,11 +268,11 @@ def test_a_stop_mid_update_names_the_checkpoint_it_leaves(tmp_path, monkeypatch,
             raise KeyboardInterrupt  # after progress["episodes"] grew, before the row and the checkpoint
         return real_stats(rollout)
 
-    monkeypatch.setattr(train, "update_stats", stopped_in_third_update)
+    monkeypatch.setattr(runfolder, "update_stats", stopped_in_third_update)
     status = train.main([*TINY, "--method", "nocomm", "--episodes", "100000", "--checkpoint-every", "1",
                          "--out", str(tmp_path)])
     stderr = capsys.readouterr().err
-    ckpt = train.load_checkpoint(str(tmp_path / "intersection__nocomm__0"))
+    ckpt = runfolder.load_checkpoint(str(tmp_path / "intersection__nocomm__0"))
     reached = int(stderr.split("interrupted at ")[1].split()[0])
     assert status == train.EXIT_INTERRUPTED and ckpt["progress"]["updates"] == 2
     assert reached > ckpt["episodes"] and f"holds {ckpt['episodes']} episodes" in stderr, stderr
@@ -279,7 +280,7 @@ def test_a_stop_mid_update_names_the_checkpoint_it_leaves(tmp_path, monkeypatch,
 
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
     path = str(tmp_path / "checkpoint.pt")
-    train.save_checkpoint(path, {"episodes": 1})
+    runfolder.save_checkpoint(path, {"episodes": 1})
 
     def dies_mid_write(obj, f):
         with open(f, "wb") as fh:
@@ -288,19 +289,19 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
 
     monkeypatch.setattr(torch, "save", dies_mid_write)
     with pytest.raises(KeyboardInterrupt):
-        train.save_checkpoint(path, {"episodes": 2})
+        runfolder.save_checkpoint(path, {"episodes": 2})
     monkeypatch.undo()
-    assert train.load_checkpoint(path)["episodes"] == 1  # the previous checkpoint is intact
+    assert runfolder.load_checkpoint(path)["episodes"] == 1  # the previous checkpoint is intact
 
 
 # ---------------------------------------------------------------------------------------------
 # The run folder's layout: a thinned progress.csv, checkpoint.pt (the policy) beside resume.pt.
 # ---------------------------------------------------------------------------------------------
 def row_ends(episodes: list[int], interval: int) -> list[bool]:
-    """Which of a run's updates (cumulative episodes) end a progress.csv row (train.ends_row)."""
+    """Which of a run's updates (cumulative episodes) end a progress.csv row (runfolder.ends_row)."""
     ends, before = [], 0
     for e in episodes:
-        ends.append(train.ends_row(before, e, interval))
+        ends.append(runfolder.ends_row(before, e, interval))
         before = e if ends[-1] else before
     return ends
 
@@ -313,8 +314,8 @@ def test_progress_rows_per_interval_and_a_stopped_run_resumes_to_the_same_rows(t
     flags = [*TINY, "--method", "nocomm", "--episodes", "40", "--checkpoint-every", "1000"]
     run = "intersection__nocomm__0"
     assert train.main([*flags, "--out", str(tmp_path / "every")]) == 0  # 40 episodes: a row per update
-    monkeypatch.setattr(train, "PROGRESS_ROWS", 4)
-    assert train.log_interval(40) == 10 and train.log_interval(500_000) == 125_000
+    monkeypatch.setattr(runfolder, "PROGRESS_ROWS", 4)
+    assert runfolder.log_interval(40) == 10 and runfolder.log_interval(500_000) == 125_000
     assert train.main([*flags, "--out", str(tmp_path / "thin")]) == 0
     every, thin = read_rows(tmp_path / "every" / run), read_rows(tmp_path / "thin" / run)
     assert same_params(params(tmp_path / "every" / run), params(tmp_path / "thin" / run))
@@ -330,7 +331,7 @@ def test_progress_rows_per_interval_and_a_stopped_run_resumes_to_the_same_rows(t
     assert int(thin[0]["links_outside_range"]) == sum(int(r["links_outside_range"]) for r in first) == 0
     # Ctrl-C during the first update that does not end a row: the stop writes a partial row, resume.pt keeps it
     stop_at = next(u for u, end in enumerate(ends, start=1) if not end)
-    real_stats, calls = train.update_stats, {"n": 0}
+    real_stats, calls = runfolder.update_stats, {"n": 0}
 
     def ctrl_c_during(rollout):
         calls["n"] += 1
@@ -338,11 +339,11 @@ def test_progress_rows_per_interval_and_a_stopped_run_resumes_to_the_same_rows(t
             os.kill(os.getpid(), signal.SIGINT)  # the first signal: the run stops cleanly after this update
         return real_stats(rollout)
 
-    monkeypatch.setattr(train, "update_stats", ctrl_c_during)
+    monkeypatch.setattr(runfolder, "update_stats", ctrl_c_during)
     assert train.main([*flags, "--out", str(tmp_path / "stopped")]) == train.EXIT_INTERRUPTED
-    monkeypatch.setattr(train, "update_stats", real_stats)
+    monkeypatch.setattr(runfolder, "update_stats", real_stats)
     stopped = tmp_path / "stopped" / run
-    state = train.load_checkpoint(str(stopped / "resume.pt"))
+    state = runfolder.load_checkpoint(str(stopped / "resume.pt"))
     assert state["progress"]["updates"] == stop_at and len(state["progress_log"]["pending"]) >= 1
     assert int(read_rows(stopped)[-1]["update"]) == stop_at  # the partial row
     assert train.main(["--resume", str(stopped)]) == 0
@@ -355,18 +356,18 @@ def test_a_run_from_before_resume_pt_resumes_from_its_full_checkpoint(tmp_path):
     committed run) is refused in one line."""
     old = tmp_path / "old" / "intersection__nocomm__0"
     assert run_train(*TINY, "--method", "nocomm", "--episodes", "4", "--out", str(old.parent)).returncode == 0
-    state = train.load_checkpoint(str(old / "resume.pt"))
+    state = runfolder.load_checkpoint(str(old / "resume.pt"))
     state.pop("progress_log")  # what an older train.py wrote as checkpoint.pt
-    train.save_checkpoint(str(old / "checkpoint.pt"), state)
+    runfolder.save_checkpoint(str(old / "checkpoint.pt"), state)
     os.remove(old / "resume.pt")
-    assert train.resume_file(str(old)) == str(old / "checkpoint.pt")
+    assert runfolder.resume_file(str(old)) == str(old / "checkpoint.pt")
     resumed = run_train("--resume", str(old), "--episodes", "8")
     assert resumed.returncode == 0, resumed.stderr
     whole = run_train(*TINY, "--method", "nocomm", "--episodes", "8", "--out", str(tmp_path / "whole"))
     assert whole.returncode == 0, whole.stderr
     assert read_rows(old) == read_rows(tmp_path / "whole" / old.name)
     assert same_params(params(old), params(tmp_path / "whole" / old.name))
-    assert (old / "resume.pt").exists() and train.load_checkpoint(str(old))["policy_only"]
+    assert (old / "resume.pt").exists() and runfolder.load_checkpoint(str(old))["policy_only"]
     os.remove(old / "resume.pt")
     refused = run_train("--resume", str(old), "--episodes", "12")
     assert refused.returncode == 2 and "holds the policy only" in refused.stderr
@@ -378,14 +379,14 @@ def test_a_500k_episode_run_logs_at_most_1000_rows(tmp_path):
     at most 1,000 of them, every one a multiple of 500 crossed, the last at the run's end; sums and episode-weighted
     means over the rows are those over the updates (to 4 significant digits)."""
     args = train.Args(episodes=500_000, tensorboard=False)
-    log = train.ProgressLog(str(tmp_path), args, {}, None, {"updates": 0, "episodes": 0})
+    log = runfolder.ProgressLog(str(tmp_path), args, {}, None, {"updates": 0, "episodes": 0})
     rng = np.random.default_rng(0)
     progress, arrived, steps = {"updates": 0, "episodes": 0, "env_steps": 0}, 0.0, 0
     while progress["episodes"] < args.episodes:
         n = int(rng.integers(16, 81))
         progress.update(updates=progress["updates"] + 1, episodes=progress["episodes"] + n,
                         env_steps=progress["env_steps"] + 10 * n)
-        row = {k: float(rng.random()) for k in train.CSV_FIELDS}
+        row = {k: float(rng.random()) for k in runfolder.CSV_FIELDS}
         row.update(update=progress["updates"], episodes=progress["episodes"], env_steps=progress["env_steps"],
                    links_outside_range=0, arrival_rate=100.0 * rng.random())
         arrived += row["arrival_rate"] * n
@@ -565,9 +566,9 @@ def test_linear_lr_schedule_goes_on_falling_when_a_resume_changes_the_budget(tmp
                      str(tmp_path)).returncode == 0
     refused = run_train("--resume", str(run), "--episodes", "16")
     assert refused.returncode == 2 and "finished its linear lr schedule at 8 episodes" in refused.stderr
-    ckpt = train.load_checkpoint(str(run / "resume.pt"))   # as if it had been stopped at d of a 24-episode budget
+    ckpt = runfolder.load_checkpoint(str(run / "resume.pt"))   # as if it had been stopped at d of a 24-episode budget
     ckpt["config"]["episodes"] = 24
-    train.save_checkpoint(str(run / "resume.pt"), ckpt)
+    runfolder.save_checkpoint(str(run / "resume.pt"), ckpt)
     d = ckpt["episodes"]
     assert run_train("--resume", str(run), "--episodes", "48").returncode == 0
     rows = read_rows(run)
@@ -575,7 +576,7 @@ def test_linear_lr_schedule_goes_on_falling_when_a_resume_changes_the_budget(tmp
     lr0 = 1e-3 * (1 - d / 24)
     done = [d] + [int(r["episodes"]) for r in resumed[:-1]]
     assert [float(r["lr"]) for r in resumed] == pytest.approx([lr0 * (1 - (e - d) / (48 - d)) for e in done], rel=1e-3)
-    assert train.load_checkpoint(str(run))["progress"]["lr_anchor"] == pytest.approx([d, lr0])
+    assert runfolder.load_checkpoint(str(run))["progress"]["lr_anchor"] == pytest.approx([d, lr0])
 
 
 def test_init_from_starts_a_new_run_from_the_source_weights(short_run, tmp_path):
@@ -586,7 +587,7 @@ def test_init_from_starts_a_new_run_from_the_source_weights(short_run, tmp_path)
                        "--out", str(tmp_path))
     assert result.returncode == 0, result.stderr
     run = tmp_path / "intersection__intnet-n2-init__0"
-    source, started = train.load_checkpoint(str(short_run)), train.load_checkpoint(str(run))
+    source, started = runfolder.load_checkpoint(str(short_run)), runfolder.load_checkpoint(str(run))
     assert source["model"].keys() == started["model"].keys()
     assert all(torch.allclose(source["model"][k], started["model"][k], atol=1e-6) for k in source["model"])
     assert started["progress"]["updates"] == 1 and started["n_agents"] == 2

@@ -221,14 +221,15 @@ def bench_train(episodes: int, repeats: int, scenario: str = "highway") -> None:
     Runs the real `train.py` (its default settings, --streams and --batch-size included) in a
     subprocess for `episodes` episodes into a temporary folder, once with --backend highway-env
     (B env.py envs) and once with --backend engine, for IntNet and No-Comm, and reads each
-    progress.csv with train.throughput (the first update, which includes start-up and numba's
+    progress.csv with runfolder.throughput (the first update, which includes start-up and numba's
     compilation, is left out). The process uses every core (torch: one thread per core, the
     default --learner-threads 0; the engine: one core).
     """
     import subprocess
     import tempfile
 
-    import train
+    import runfolder
+
 
     print(f"train.py --scenario {scenario} --episodes {episodes}: env steps/s (learning included) "
           f"and learning's share of wall time; median of {repeats}")
@@ -245,7 +246,7 @@ def bench_train(episodes: int, repeats: int, scenario: str = "highway") -> None:
                          "--eager"],
                         check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                     )
-                    stats = train.throughput(f"{tmp}/{name}/progress.csv")
+                    stats = runfolder.throughput(f"{tmp}/{name}/progress.csv")
                     values.append(stats["env_steps_per_s"])
                     shares.append(stats["learn_fraction"])
                 rates[backend] = statistics.median(values)
@@ -293,7 +294,8 @@ def bench_compile(episodes: int, scenario: str = "merge", method: str = "intnet"
     import subprocess
     import tempfile
 
-    import train
+    import runfolder
+
 
     unknown = [v for v in variants if v.rpartition(":")[2] not in COMPILE_VARIANTS]
     if unknown:
@@ -328,7 +330,7 @@ def bench_compile(episodes: int, scenario: str = "merge", method: str = "intnet"
             rest = rows[1:]
             if not rest:
                 raise SystemExit(f"tools.bench compile: {name} played a single update; raise --episodes")
-            stats = train.throughput(f"{folder}/progress.csv", skip_updates=warm_updates + 1)
+            stats = runfolder.throughput(f"{folder}/progress.csv", skip_updates=warm_updates + 1)
             rates[name] = statistics.median(float(r["env_steps_per_s"]) for r in rest)
             collect = statistics.median(float(r["collect_s"]) for r in rest)
             learn = statistics.median(float(r["learn_s"]) for r in rest)
@@ -379,6 +381,7 @@ def bench_evaluate(episodes: int, repeats: int, scenarios=None, methods=None) ->
 
     import engine
     import evaluate
+    import runfolder
     import train
 
     torch.set_num_threads(1)
@@ -390,7 +393,7 @@ def bench_evaluate(episodes: int, repeats: int, scenarios=None, methods=None) ->
     ratios = []
     for scenario in scenarios:
         for method in methods:
-            run = {"checkpoint": train.checkpoint_file(f"results/runs/{scenario}__{method}__0")}
+            run = {"checkpoint": runfolder.checkpoint_file(f"results/runs/{scenario}__{method}__0")}
             method_name, spec, cfg, state, _ = evaluate.load_run(run)
             env, model = evaluate.build_env_and_model(method_name, {**spec, "backend": "highway-env"}, cfg, state)
             overrides = {k: v for k, v in spec.items() if k != "scenario"}
@@ -518,7 +521,6 @@ def _unpack_revision(rev: str, folder: str) -> str:
 
 def _variant_code(variants, folder: str) -> dict:
     """{revision: folder of its files} for the REV:NAME variants ('' = this checkout), each unpacked once."""
-    import os
 
     code = {"": ROOT}
     for variant in variants:
@@ -629,6 +631,7 @@ def _profiled():
 
     import engine
     import intnet
+    import learner
     import train
 
     rows = (("collect: the rollout", train.collect_rollout),
@@ -640,7 +643,7 @@ def _profiled():
             ("    observation predictor f_obs", intnet.ObservationPredictor.forward),
             ("  simulator step (engine.py)", engine.BatchedScenario.step),
             ("learn: the update", train.a2c_update),
-            ("  losses (Eqs. 6-7)", train.compute_losses),
+            ("  losses (Eqs. 6-7)", learner.compute_losses),
             ("  backward", torch.Tensor.backward),
             ("  optimiser step", torch.optim.RMSprop.step))
     return [(label, inspect.unwrap(fn).__code__) for label, fn in rows]
@@ -662,6 +665,8 @@ def bench_profile(episodes: int, scenario: str, method: str, warm: int = 200, co
     import pstats
     import tempfile
 
+    import runfolder
+
     import train
 
     base = ["--scenario", scenario, "--method", method, "--learner-threads", "1", "--no-tensorboard"]
@@ -674,7 +679,7 @@ def bench_profile(episodes: int, scenario: str, method: str, warm: int = 200, co
             source = f"from the weights of {committed} (trained; --init-from)"
         else:
             train.main(base + ["--episodes", str(warm), "--out", tmp, "--run-name", "run"])
-            start_episodes = train.load_checkpoint(f"{tmp}/run")["episodes"]
+            start_episodes = runfolder.load_checkpoint(f"{tmp}/run")["episodes"]
             argv = ["--resume", f"{tmp}/run", "--episodes", str(start_episodes + episodes), "--learner-threads", "1"]
             argv += ["--compile"] if compiled else ["--eager"]
             source = f"continuing a fresh {warm}-episode run"

@@ -56,6 +56,7 @@ import numpy as np
 
 import env as env_module
 import evaluate
+import learner
 import rules
 import train
 from tools import collisions
@@ -215,7 +216,7 @@ def play(name: str, n_agents: int, args: Args) -> dict:
         crash = collisions.classify(env.core)
         records.append({"arrived_all": bool(episode["metrics"]["arrived_all"]),
                         "collided": bool(episode["metrics"]["collided"]),
-                        "discounted_team_return": train.discounted_team_return(episode, 0.9), **crash})
+                        "discounted_team_return": learner.discounted_team_return(episode, 0.9), **crash})
     env.close()
     n = len(records)
     pairs = Counter(r["pair"] for r in records if r.get("pair"))

@@ -144,9 +144,9 @@ def episodes_done(run_dir: str) -> int:
     path = os.path.join(run_dir, "checkpoint.pt")
     if not os.path.exists(path):
         return 0
-    import train
+    import runfolder
 
-    return int(train.load_checkpoint(path)["episodes"])
+    return int(runfolder.load_checkpoint(path)["episodes"])
 
 
 def command(run: Run, out: str, episodes: int, compile: bool = False) -> tuple[list[str], str]:
@@ -193,19 +193,19 @@ def only_globs(only: str) -> list[str]:
 
 
 def slim_run(run_dir: str) -> str:
-    """Replace a run folder's checkpoint.pt by its policy-only form (train.policy_checkpoint: no optimiser or
+    """Replace a run folder's checkpoint.pt by its policy-only form (runfolder.policy_checkpoint: no optimiser or
     RNG state, about half the bytes) and re-key the cached evaluations that were computed from the full
     checkpoint (an evaluation reads only the weights, config and counters, which are unchanged) to the new
     file's digest, so nothing is evaluated again. -> what it did, as one line."""
     import evaluate
-    import train
+    import runfolder
 
     path = os.path.join(run_dir, "checkpoint.pt")
-    ckpt = train.load_checkpoint(path)
+    ckpt = runfolder.load_checkpoint(path)
     if ckpt.get("policy_only"):
         return "already policy-only"
     before, (caches, _) = os.path.getsize(path), cached_evaluations(run_dir)
-    train.save_checkpoint(path, train.policy_checkpoint(ckpt))
+    runfolder.save_checkpoint(path, runfolder.policy_checkpoint(ckpt))
     new_digest = evaluate.checkpoint_digest(path)
     for name, cached in caches.items():
         evaluate.write_json(os.path.join(run_dir, name), {**cached, "checkpoint_sha256": new_digest})

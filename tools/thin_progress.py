@@ -4,12 +4,12 @@
     python -m tools.thin_progress results/runs/merge__intnet__0 --out /tmp/slim   # a copy in /tmp/slim/<run>/
 
 train.py writes this layout itself since resume.pt exists; this tool converts the runs trained before it:
-  - progress.csv: one row per train.log_interval(--episodes) = ceil(episodes / 1000) training episodes, each
-    row the updates since the row before aggregated as train.thin_rows aggregates them (the last value of the
+  - progress.csv: one row per runfolder.log_interval(--episodes) = ceil(episodes / 1000) training episodes, each
+    row the updates since the row before aggregated as runfolder.thin_rows aggregates them (the last value of the
     cumulative columns, sums of counts and seconds, episode-weighted means of everything else), every number
-    at 4 significant digits (train.csv_cell). A file already thinned comes out unchanged. Cells an older
+    at 4 significant digits (runfolder.csv_cell). A file already thinned comes out unchanged. Cells an older
     train.py left empty (a column added later) stay empty.
-  - checkpoint.pt: train.policy_checkpoint of a full checkpoint (no optimiser, RNG or pending-log state),
+  - checkpoint.pt: runfolder.policy_checkpoint of a full checkpoint (no optimiser, RNG or pending-log state),
     written beside it, read back and checked bitwise against the original weights (model and centralised
     critic) and entries before it replaces the file. evaluate.py caches each run's evaluation (eval_*.json)
     under the checkpoint's sha256 (checkpoint_sha256); the evaluations of the old file are re-keyed to the new
@@ -33,10 +33,12 @@ if ROOT not in sys.path:  # `python tools/thin_progress.py` works as well as `py
 
 import torch
 
+import runfolder
+
 import train
 
 INTEGER_COLUMNS = ("update", "episodes", "env_steps")
-"""progress.csv columns written as integers (train.update_row's ints); every other cell is a float."""
+"""progress.csv columns written as integers (runfolder.update_row's ints); every other cell is a float."""
 
 
 def run_folders(paths: list[str]) -> list[str]:
@@ -64,10 +66,10 @@ def thin_progress(rows: list[dict], interval: int) -> list[dict]:
     for i, raw in enumerate(rows):
         pending.append(raw)
         episodes = int(float(raw["episodes"]))
-        if i == len(rows) - 1 or train.ends_row(before["episodes"], episodes, interval):
-            row = train.thin_rows([{k: number(k, v) for k, v in r.items()} for r in pending], before)
+        if i == len(rows) - 1 or runfolder.ends_row(before["episodes"], episodes, interval):
+            row = runfolder.thin_rows([{k: number(k, v) for k, v in r.items()} for r in pending], before)
             # a column an older train.py had not yet (empty in every update of the row) stays empty
-            thinned.append({k: "" if all(r[k] == "" for r in pending) else train.csv_cell(v) for k, v in row.items()})
+            thinned.append({k: "" if all(r[k] == "" for r in pending) else runfolder.csv_cell(v) for k, v in row.items()})
             pending, before = [], {"episodes": row["episodes"], "env_steps": row["env_steps"]}
     return thinned
 
@@ -78,7 +80,7 @@ def thin_csv(run_dir: str) -> str:
     if not os.path.exists(path):
         return "no progress.csv"
     with open(os.path.join(run_dir, "config.json")) as fh:
-        interval = train.log_interval(json.load(fh)["args"]["episodes"])
+        interval = runfolder.log_interval(json.load(fh)["args"]["episodes"])
     with open(path, newline="") as fh:
         reader = csv.DictReader(fh)
         fields, rows = reader.fieldnames, list(reader)
@@ -105,10 +107,10 @@ def same_bits(a, b) -> bool:
 def slim_checkpoint(run_dir: str) -> str:
     """Replace run_dir/checkpoint.pt by its policy-only form once the written file is checked against the
     original, and re-key the cached evaluations of the old file. -> what it did, in a few words."""
-    path = os.path.join(run_dir, train.CHECKPOINT)
+    path = os.path.join(run_dir, runfolder.CHECKPOINT)
     if not os.path.exists(path):
         return "no checkpoint.pt"
-    full = train.load_checkpoint(path)
+    full = runfolder.load_checkpoint(path)
     if full.get("policy_only"):
         return "checkpoint already policy-only"
     import evaluate  # (evaluate.py pulls in highway-env: only for a checkpoint that changes)
@@ -116,9 +118,9 @@ def slim_checkpoint(run_dir: str) -> str:
 
     caches, _ = cached_evaluations(run_dir)  # the evaluations of this very file (its digest, this EVAL_FORMAT)
     tmp = path + ".slim"
-    train.save_checkpoint(tmp, train.policy_checkpoint(full))
-    written = train.load_checkpoint(tmp)
-    kept = [k for k in full if k not in train.RESUME_ONLY]
+    runfolder.save_checkpoint(tmp, runfolder.policy_checkpoint(full))
+    written = runfolder.load_checkpoint(tmp)
+    kept = [k for k in full if k not in runfolder.RESUME_ONLY]
     tensors = [k for k in ("model", "critic") if k in full]
     if not (all(same_bits(full[k], written[k]) for k in tensors)
             and all(written[k] == full[k] for k in kept if k not in tensors)
@@ -152,7 +154,7 @@ def main(argv=None) -> int:
             copy = os.path.join(args.out, os.path.basename(os.path.normpath(run_dir)))
             os.makedirs(copy, exist_ok=True)
             for name in os.listdir(run_dir):
-                if name != train.RESUME and os.path.isfile(os.path.join(run_dir, name)):
+                if name != runfolder.RESUME and os.path.isfile(os.path.join(run_dir, name)):
                     shutil.copy2(os.path.join(run_dir, name), os.path.join(copy, name))
             run_dir = copy
         print(f"{run_dir}: {thin_csv(run_dir)}; {slim_checkpoint(run_dir)}", flush=True)
