@@ -335,7 +335,7 @@ def block_means(progress: dict, metric: str, window: int, up_to: Optional[int] =
 
 
 def read_progress(run: dict) -> Optional[dict]:
-    """A run's progress.csv (one row per update, written by train.py) as arrays per column; None without one."""
+    """A run's progress.csv (one row per logging interval, runfolder.ProgressLog) as arrays per column; None without one."""
     path = os.path.join(run["dir"], "progress.csv")
     if not os.path.exists(path):
         return None

@@ -11,7 +11,7 @@ Agent i always attends to itself (the diagonal of adj is ignored and treated as 
 where adj[i, j] = 1 (i RECEIVES from j). A row of alpha sums to one.
 
 Part A (the paper): values of alpha and h', and their gradients with respect to h, W and a, on 0/1
-graphs. Part B (the project's choice 13, intnet.py docstring): the scheduler's graph is a
+graphs. Part B (the project's choice 13, docs/differences.md): the scheduler's graph is a
 straight-through tensor, so alpha must be differentiable in adj. Write the masked softmax as
     numer_ij = adj_ij * exp(min(e_ij - shift_i, 0)),  shift_i = max_{k in N(i) u {i}} e_ik (detached),
     alpha_ij = numer_ij / sum_k numer_ik

@@ -1,8 +1,8 @@
 """Exercise 6 (***): Eq. (1) the policy fingerprint, Eqs. (2)-(4) the recursive intention forecast.
 
 Mirrors: intnet.py, `IntNet.initial_state` (fp^{-1}), `StepOutput.probs` (fp^t) and
-`IntNet.predict_intentions` (with `ObservationPredictor` = f_obs); choices 2, 4-9 of intnet.py's
-docstring. Paper: §III-B1 Eq. (1), §III-B2 Eqs. (2)-(4).
+`IntNet.predict_intentions` (with `ObservationPredictor` = f_obs); choices 2, 4-9 of docs/differences.md
+("The model's choices"). Paper: §III-B1 Eq. (1), §III-B2 Eqs. (2)-(4).
 
 You get a built IntNet `model` and use its pieces (do not call model.predict_intentions):
     model.obs_predictor(obs, own_fp, others_fp)   f_obs: (B,N,O), (B,N,A), (B,N,A) -> (B,N,O)
