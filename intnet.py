@@ -603,12 +603,16 @@ def standardized_advantage(advantage: Tensor, mask: Tensor) -> Tensor:
 
 
 def actor_critic_loss(log_prob: Tensor, value: Tensor, returns: Tensor, mask: Tensor, value_coeff: float,
-                      normalize_advantage: bool = False) -> Tensor:
+                      normalize_advantage: bool = False, per: str = "env-steps") -> Tensor:
     """Eq. (7): L_AC = -sum A log pi(a|o, m) + lambda * sum (R - V)^2, with A = R - V (V detached).
 
     All inputs (B, T, N) (any matching shape whose last axis is agents); sums over active agent-steps,
-    divided by the number of env steps (a (b, t) with any active agent), as MAGIC/IC3Net normalise
-    their gradients. -> scalar.
+    divided by (per):
+      "env-steps"    the number of env steps (a (b, t) with any active agent), as MAGIC/IC3Net normalise
+                     their gradients (choice 16; train.py --loss-scale env-steps, --table-v);
+      "agent-steps"  the number of active agent-steps: a mean per acting CAV, the scale of the entropy
+                     bonus and of PPO's losses, so that no term's weight changes with the CAV count
+                     (train.py's default; not in the paper). -> scalar.
 
     normalize_advantage (not in the paper, nor in IC3Net/MAGIC; train.py --advantage-norm): A is
     standardised over the batch's active agent-steps, (A - mean) / (std + 1e-8), as PPO/A2C
@@ -622,8 +626,13 @@ def actor_critic_loss(log_prob: Tensor, value: Tensor, returns: Tensor, mask: Te
         advantage = standardized_advantage(advantage, mask)
     policy_loss = -(advantage * log_prob * mask).sum()
     value_loss = ((value - returns).pow(2) * mask).sum()
-    env_steps = (mask.sum(-1) > 0).sum().clamp(min=1)         # per env step, as MAGIC/IC3Net (choice 16)
-    return (policy_loss + value_coeff * value_loss) / env_steps
+    if per == "env-steps":
+        count = (mask.sum(-1) > 0).sum().clamp(min=1)         # per env step, as MAGIC/IC3Net (choice 16)
+    elif per == "agent-steps":
+        count = mask.sum().clamp(min=1)                        # per acting agent-step
+    else:
+        raise ValueError(f"per must be 'env-steps' or 'agent-steps', got {per!r}")
+    return (policy_loss + value_coeff * value_loss) / count
 
 
 def obs_prediction_loss(predicted: Tensor, target: Tensor, mask: Tensor) -> Tensor:

@@ -417,7 +417,7 @@ def compute_losses(rollout: dict, reward_type: str, args, critic=None, max_steps
         _, returns = gae_advantages(rewards, value, returns, rollout["active"], rollout["ends"], args.gamma,
                                     args.gae_lambda)
     ac_loss = intnet.actor_critic_loss(rollout["log_prob"], value, returns, mask, args.value_coeff,
-                                       normalize_advantage=args.advantage_norm)
+                                       normalize_advantage=args.advantage_norm, per=args.loss_scale)
     losses = {"ac_loss": ac_loss, "entropy": (rollout["entropy"] * mask).sum() / mask.sum().clamp(min=1),
               "explained_variance": explained_variance(value, returns, mask)}
     loss = ac_loss - args.entropy_coeff * losses["entropy"]
@@ -488,6 +488,36 @@ def a2c_update(model, critic, optimizer, rollout: dict, reward_type: str, args, 
         loss = loss * float("nan")
     grad_norm = gradient_step(loss, trained_parameters(model, critic), optimizer, args, update)
     return losses, grad_norm
+
+
+def critic_warmup_update(model, critic, optimizer, rollout: dict, reward_type: str, args, update: int, max_steps: int):
+    """--critic-warmup: one step on the value loss alone, through the critic's own parameters (the value head of
+    the shared critic, or --critic central's network): the actor's weights do not move. For --init-from, whose
+    trained actor would otherwise take its first steps on a new critic's errors (advantage normalisation turns
+    them into full-size policy steps). Not in the paper. -> (losses, grad_norm)"""
+    mask = rollout["active"].float()
+    returns = episode_returns(rollout, reward_type, args.env_version, args.gamma)
+    if critic is not None:
+        value = critic_values(critic, rollout, max_steps)
+        params = list(critic.parameters())
+    else:  # the shared head: PPO's rollout was collected without gradients, replay it to get them
+        value = rollout["value"] if rollout["value"].requires_grad else \
+            replay_rollout(model, rollout, torch.arange(mask.shape[0]))["value"]
+        params = list(model.heads.value.parameters())
+    value_loss = ((value - returns).pow(2) * mask).sum() / mask.sum().clamp(min=1)
+    if not torch.isfinite(value_loss):
+        raise NonFiniteLoss(f"critic warm-up loss is {value_loss.item()} at update {update}")
+    optimizer.zero_grad(set_to_none=True)
+    value_loss.backward()
+    kept = {id(p) for p in params}
+    for group in optimizer.param_groups:  # the actor's gradients are dropped: the optimiser skips a None grad
+        for p in group["params"]:
+            if id(p) not in kept:
+                p.grad = None
+    grad_norm = torch.nn.utils.clip_grad_norm_(params, args.max_grad_norm if args.max_grad_norm > 0 else float("inf"))
+    optimizer.step()
+    return {"loss": value_loss, "ac_loss": args.value_coeff * value_loss,
+            "explained_variance": explained_variance(value, returns, mask)}, grad_norm
 
 
 def ppo_update(model, critic, optimizer, rollout: dict, reward_type: str, args, update: int, max_steps: int):

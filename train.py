@@ -79,6 +79,7 @@ HORIZONS = range(1, 7)  # Fig. 8 explores H = 1..6
 OPTIMIZERS = ("rmsprop", "adam")
 REWARDS = ("method", "team", "individual")
 LR_SCHEDULES = ("constant", "linear")
+LOSS_SCALES = ("agent-steps", "env-steps")
 CHANNEL_MODELS = ("independent", "gilbert")  # channel.CHANNEL_MODELS (not imported here: keeps --help light)
 ENV_VERSIONS = ("v2", "v1")  # env.VERSIONS (not imported here: env.py pulls in highway-env)
 OBSERVATIONS = ("paper", "target-speed", "speed-scaled", "target-speed+speed-scaled")  # engine.OBSERVATIONS
@@ -86,6 +87,10 @@ EVAL_SEED_OFFSET = 10**9
 """Evaluation episode i uses env seed EVAL_SEED_OFFSET + i; training env seeds are < 10**9."""
 """progress.csv / runs.csv: fraction of active agent-steps taking each action (a constant policy shows as 1.0)."""
 BACKENDS = ("engine", "highway-env")  # engine.BACKENDS (not imported here: keeps --help light)
+ENTROPY_COEFF = {"env-steps": 0.05, "agent-steps": 0.018}
+"""--entropy-coeff's default under each --loss-scale. 0.018 = 0.05 / 2.75: 4 CAVs at the intersection weigh the bonus
+as under the per-env-step scale with 0.05 (its trained 500k policies act with 2.62-2.75 CAVs per env step, measured
+by collecting 8 rollouts of 16 streams with them); at 10 CAVs that scale gave it a weight of 0.05 / N, this one keeps it"""
 UPDATE_WORD = 7919  # SeedSequence([seed, UPDATE_WORD, u]) seeds torch at update u
 EXIT_BAD_ARGS, EXIT_NONFINITE, EXIT_INTERRUPTED = 2, 3, 130
 
@@ -157,8 +162,14 @@ class Args:
     advantage_norm: bool = True
     """standardise the advantages R - V over each update's active agent-steps (not in the paper nor in
     IC3Net/MAGIC; --no-advantage-norm or --table-v = Eq. (7) as written)"""
-    entropy_coeff: float = 0.05
-    """entropy bonus weight (the paper names none; IC3Net/MAGIC default to 0, as --table-v)"""
+    loss_scale: str = "env-steps"
+    """what the loss's terms are means over: env-steps (Eq. (7)'s sums divided by env steps, MAGIC's, as the paper;
+    the entropy bonus and Eq. (6) are per acting agent-step, so at N acting CAVs the bonus weighs 1/N as much
+    against the policy gradient) | agent-steps (every term per acting CAV and step, as PPO's losses always are, so
+    no weight changes with the CAV count; not in the paper; run name suffix -lsagent)"""
+    entropy_coeff: Optional[float] = None
+    """entropy bonus weight (the paper names none; IC3Net/MAGIC default to 0, as --table-v); default: 0.05 under
+    --loss-scale env-steps, ENTROPY_COEFF_PER_AGENT_STEP (0.018) under agent-steps, the same weight at 4 CAVs"""
     entropy_schedule: str = "constant"
     """constant | linear: the entropy bonus weight falls linearly from --entropy-coeff at episode 0 to 0 at
     --episodes (set before each update from the episodes trained so far, logged as entropy_coeff in
@@ -202,6 +213,11 @@ class Args:
     """--comm-target: the dual ascent's step size (price change per unit of density above the target)"""
     obs_loss_coeff: float = 1.0
     """weight of the observation-prediction loss Eq. (6) when the model predicts (IntNet)"""
+    critic_warmup: int = 0
+    """updates at the start of the run whose only step trains the critic on the value loss
+    (learner.critic_warmup_update: the value head, or --critic central's network; the actor's weights do not
+    move): for --init-from, whose trained actor would otherwise first learn from a new critic's errors. Not in
+    the paper"""
     max_grad_norm: float = 0.0
     """clip the gradient norm to this value (0 = no clipping, as in MAGIC)"""
     learner_threads: int = 0
@@ -231,6 +247,11 @@ class Args:
     channel_burst_length: float = 3.0
     """V2V channel, gilbert: mean loss-burst length in steps (>= 1; p <= L / (L + 1) unless p = 1)"""
 
+
+
+    def __post_init__(self):
+        if self.entropy_coeff is None:  # the bonus's default weight depends on what the loss is a mean over
+            self.entropy_coeff = ENTROPY_COEFF.get(self.loss_scale, ENTROPY_COEFF["env-steps"])
 
 # ----------------------------------------------------------------------------------------------
 # Command line: argparse built from the dataclass, so `--help` is the field docstrings.
@@ -285,7 +306,7 @@ def build_parser() -> argparse.ArgumentParser:
         f"< 10**9); evaluate.py uses env seeds >= {EVAL_SEED_OFFSET}, so the two never overlap.",
         choices={"scenario": SCENARIO_NAMES, "method": tuple(METHODS), "horizon": tuple(HORIZONS), "optimizer": OPTIMIZERS, "reward": REWARDS, "lr_schedule": LR_SCHEDULES, "entropy_schedule": LR_SCHEDULES,
                  "env_version": ENV_VERSIONS, "observation": OBSERVATIONS, "channel_model": CHANNEL_MODELS, "backend": BACKENDS,
-                 "algo": ALGOS, "critic": CRITICS},
+                 "algo": ALGOS, "critic": CRITICS, "loss_scale": LOSS_SCALES},
     )
 
 
@@ -322,6 +343,8 @@ def parse_args(argv=None) -> tuple[Args, set]:
         problems.append(f"--gae-lambda must be in [0, 1] (1 = Monte-Carlo returns, Eq. 7), got {args.gae_lambda}")
     if not 0.0 < args.ppo_clip < 1.0:
         problems.append(f"--ppo-clip must be in (0, 1), got {args.ppo_clip}")
+    if args.critic_warmup < 0:
+        problems.append(f"--critic-warmup must be >= 0 updates (0 = none), got {args.critic_warmup}")
     if args.comm_cost < 0:
         problems.append(f"--comm-cost must be >= 0 (0 = the paper: no price on links), got {args.comm_cost}")
     if args.comm_target is not None and not 0.0 < args.comm_target < 1.0:
@@ -433,10 +456,10 @@ def make_env(scenario: str, n_cavs=None, render_mode=None, version="v2", backend
     return env_module.make_env(scenario, n_cavs=n_cavs, render_mode=render_mode, version=version, n_hdvs=n_hdvs)
 
 
-TABLE_V_SETTINGS = dict(lr=1e-4, batch_size=200, advantage_norm=False, entropy_coeff=0.0)
+TABLE_V_SETTINGS = dict(lr=1e-4, batch_size=200, advantage_norm=False, entropy_coeff=0.0, loss_scale="env-steps")
 """What --table-v restores: Table V's learning rate and batch size (per stream, as IC3Net/MAGIC's
 per-process batch_size), Eq. (7)'s raw advantage and no entropy bonus (IC3Net/MAGIC's defaults).
-This project's defaults differ in exactly these four fields (docs/extensions.md)."""
+This project's defaults differ in exactly these four fields, and --loss-scale is Eq. (7)'s (docs/extensions.md)."""
 
 LEGACY_FIELDS = ("workers",)
 """Args fields of runs trained by the multi-process trainer (a `workers` field): rollout worker processes."""
@@ -450,6 +473,7 @@ def saved_args(config: dict) -> Args:
     config = dict(config)
     # Fields added after a run was saved take the value that run was trained with, not today's default.
     config.setdefault("advantage_norm", False)  # runs saved without the field: Eq. (7)'s raw advantage
+    config.setdefault("loss_scale", "env-steps")  # runs saved without the field: Eq. (7) per env step
     if "workers" in config:
         config.setdefault("backend", "highway-env")
         config.setdefault("streams", max(int(config["workers"] or 1), 1))
@@ -583,6 +607,8 @@ def default_run_name(args: Args, default_n_cavs: int) -> str:
         variant += f"-ent{args.entropy_schedule}"
     if args.init_from is not None:
         variant += "-init"
+    if args.loss_scale != Args.loss_scale:
+        variant += f"-ls{args.loss_scale.split('-')[0]}"
     if args.algo != "a2c":
         variant += f"-{args.algo}"
     if args.gae_lambda != 1.0:
@@ -828,6 +854,8 @@ def learn(update_rule, model, critic, optimizer, rollout: dict, reward_type: str
     price = progress["comm_lambda"]  # the price on links this update pays: --comm-cost, or dual ascent's
     update_args = dataclasses.replace(args, entropy_coeff=scheduled_entropy_coeff(args, progress["episodes"]),
                                       **({} if args.comm_target is None else {"comm_cost": price}))
+    if progress["updates"] < args.critic_warmup:  # the critic alone, the actor still
+        update_rule = learner.critic_warmup_update
     losses, grad_norm = update_rule(model, critic, optimizer, rollout, reward_type, update_args,
                                     progress["updates"] + 1, max_steps)
     losses["entropy_coeff"] = update_args.entropy_coeff  # logged: --entropy-schedule's weight of this update

@@ -201,3 +201,67 @@ def test_the_rollouts_link_counts_carry_the_schedulers_gradient():
     assert used.sum() > 0
     grads = torch.autograd.grad(used.sum(), list(model.scheduler.parameters()), allow_unused=True)
     assert sum(float(g.abs().sum()) for g in grads if g is not None) > 0
+
+
+def entropy_weight(args, n_agents):
+    """The entropy bonus's weight per acting agent-step, relative to the policy gradient's: on a real rollout
+    at n_agents CAVs with A = 1 everywhere (V = R - 1), d loss / d entropy over d loss / d log pi."""
+    args = train.Args(**{**vars(args), "n_agents": n_agents, "advantage_norm": False, "streams": 2})
+    torch.manual_seed(0)
+    envs = train.make_envs(args)
+    envs.reset()
+    model = train.build_model(args.method, envs.obs_dim, 5, train.model_config(args))
+    rollout = train.collect_rollout(envs, model, 8)
+    returns = learner.episode_returns(rollout, "team", args.env_version, args.gamma)
+    rollout["value"] = (returns - 1.0).detach()
+    rollout["log_prob"] = rollout["log_prob"].detach().requires_grad_()
+    rollout["entropy"] = rollout["entropy"].detach().requires_grad_()
+    loss = learner.compute_losses(rollout, "team", args)["loss"]
+    d_log_prob, d_entropy = torch.autograd.grad(loss, [rollout["log_prob"], rollout["entropy"]])
+    act = rollout["active"]
+    assert act.sum() > act.shape[0] * act.shape[1]  # several CAVs act at once
+    return float(d_entropy[act].mean() / d_log_prob[act].mean())
+
+
+def test_the_entropy_bonus_weighs_the_same_per_cav_at_4_and_10_cavs():
+    """One scale for every term (--loss-scale agent-steps): the entropy bonus's weight against the policy
+    gradient is --entropy-coeff at 4 CAVs and at 10 alike; under Eq. (7)'s per-env-step scale (--loss-scale
+    env-steps, MAGIC's and the default) it is --entropy-coeff / (acting CAVs per step), smaller at 10 CAVs."""
+    args = train.Args(scenario="intersection", method="nocomm", n_hdvs=0, loss_scale="agent-steps")
+    assert args.entropy_coeff == train.ENTROPY_COEFF["agent-steps"]
+    at4, at10 = entropy_weight(args, 4), entropy_weight(args, 10)
+    assert at4 == pytest.approx(args.entropy_coeff, rel=1e-4) and at10 == pytest.approx(args.entropy_coeff, rel=1e-4)
+    old = train.Args(scenario="intersection", method="nocomm", n_hdvs=0, loss_scale="env-steps")
+    assert old.entropy_coeff == 0.05
+    old4, old10 = entropy_weight(old, 4), entropy_weight(old, 10)
+    assert old10 < old4 / 1.5 < old.entropy_coeff
+
+
+def test_runs_saved_before_the_loss_scale_keep_eq7_per_env_step():
+    """A config.json without loss_scale (every run trained before it) reads back as --loss-scale env-steps, the
+    scale it was trained with; --table-v is Eq. (7) as written, per env step too."""
+    config = {k: v for k, v in vars(train.Args(scenario="merge")).items() if k != "loss_scale"}
+    assert train.saved_args(config).loss_scale == "env-steps"
+    assert train.TABLE_V_SETTINGS["loss_scale"] == "env-steps"
+    assert train.default_run_name(train.Args(loss_scale="agent-steps"), 4) == "highway__intnet-lsagent__0"
+    assert train.default_run_name(train.Args(), 4) == "highway__intnet__0"
+
+
+@pytest.mark.parametrize("critic", ["shared", "central"])
+def test_a_critic_warmup_step_moves_the_critic_only(critic):
+    """--critic-warmup: the step trains the critic (the shared value head, or the central critic) on the value
+    loss; every other weight of the model, the actor's, is unchanged bit for bit."""
+    args, model, envs, rollout = make_rollout("intnet", streams=2, quota=8, scenario="intersection")
+    args = train.Args(**{**vars(args), "critic": critic})
+    critic_net = learner.CentralCritic(envs.obs_dim) if critic == "central" else None
+    optimizer = learner.make_optimizer(model, args, critic_net)
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    critic_before = None if critic_net is None else [p.clone() for p in critic_net.parameters()]
+    losses, _ = learner.critic_warmup_update(model, critic_net, optimizer, rollout, "team", args, 1, 50)
+    after = model.state_dict()
+    moved = {k for k in before if not torch.equal(before[k], after[k])}
+    if critic == "shared":
+        assert moved == {"heads.value.weight", "heads.value.bias"}
+    else:
+        assert not moved and any(not torch.equal(a, b) for a, b in zip(critic_before, critic_net.parameters()))
+    assert torch.isfinite(losses["loss"])
