@@ -194,23 +194,11 @@ def only_globs(only: str) -> list[str]:
 
 def slim_run(run_dir: str) -> str:
     """Replace a run folder's checkpoint.pt by its policy-only form (runfolder.policy_checkpoint: no optimiser or
-    RNG state, about half the bytes) and re-key the cached evaluations that were computed from the full
-    checkpoint (an evaluation reads only the weights, config and counters, which are unchanged) to the new
-    file's digest, so nothing is evaluated again. -> what it did, as one line."""
-    import evaluate
-    import runfolder
+    RNG state, about half the bytes), checked bitwise, and re-key the cached evaluations of the full checkpoint to
+    the new file's digest, so nothing is evaluated again (tools/thin_progress.slim_checkpoint). -> one line."""
+    from tools import thin_progress
 
-    path = os.path.join(run_dir, "checkpoint.pt")
-    ckpt = runfolder.load_checkpoint(path)
-    if ckpt.get("policy_only"):
-        return "already policy-only"
-    before, (caches, _) = os.path.getsize(path), cached_evaluations(run_dir)
-    runfolder.save_checkpoint(path, runfolder.policy_checkpoint(ckpt))
-    new_digest = evaluate.checkpoint_digest(path)
-    for name, cached in caches.items():
-        evaluate.write_json(os.path.join(run_dir, name), {**cached, "checkpoint_sha256": new_digest})
-    return (f"checkpoint {before / 1e6:.2f} -> {os.path.getsize(path) / 1e6:.2f} MB, "
-            f"{len(caches)} cached evaluation(s) re-keyed")
+    return thin_progress.slim_checkpoint(run_dir)
 
 
 def collect(run: Run, out: str, dest: str, episodes: int) -> str:

@@ -106,13 +106,14 @@ def same_bits(a, b) -> bool:
 
 def slim_checkpoint(run_dir: str) -> str:
     """Replace run_dir/checkpoint.pt by its policy-only form once the written file is checked against the
-    original, and re-key the cached evaluations of the old file. -> what it did, in a few words."""
+    original, and re-key the cached evaluations of the old file (tools/sweep.py --slim calls it too). -> what it
+    did, in a few words."""
     path = os.path.join(run_dir, runfolder.CHECKPOINT)
     if not os.path.exists(path):
-        return "no checkpoint.pt"
+        return "missing"
     full = runfolder.load_checkpoint(path)
     if full.get("policy_only"):
-        return "checkpoint already policy-only"
+        return "already policy-only"
     import evaluate  # (evaluate.py pulls in highway-env: only for a checkpoint that changes)
     from tools.sweep import cached_evaluations
 
@@ -133,7 +134,7 @@ def slim_checkpoint(run_dir: str) -> str:
     digest = evaluate.checkpoint_digest(path)
     for name, cached in caches.items():
         evaluate.write_json(os.path.join(run_dir, name), {**cached, "checkpoint_sha256": digest})
-    return (f"checkpoint {size / 1e6:.2f} -> {os.path.getsize(path) / 1e6:.2f} MB policy-only, weights bitwise "
+    return (f"{size / 1e6:.2f} -> {os.path.getsize(path) / 1e6:.2f} MB policy-only, weights bitwise "
             f"unchanged, {len(caches)} cached evaluation(s) re-keyed")
 
 
@@ -157,7 +158,7 @@ def main(argv=None) -> int:
                 if name != runfolder.RESUME and os.path.isfile(os.path.join(run_dir, name)):
                     shutil.copy2(os.path.join(run_dir, name), os.path.join(copy, name))
             run_dir = copy
-        print(f"{run_dir}: {thin_csv(run_dir)}; {slim_checkpoint(run_dir)}", flush=True)
+        print(f"{run_dir}: {thin_csv(run_dir)}; checkpoint {slim_checkpoint(run_dir)}", flush=True)
     return 0
 
 
